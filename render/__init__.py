@@ -8,6 +8,7 @@ and differentiates; the float dtype follows the inputs.
 from render.irradiance import irradiance, radiance, radiance_from_irradiance
 from render.scene import (
     BoxOccluder,
+    PolygonOccluder,
     DiskLight,
     PointLight,
     PolygonLight,
@@ -16,6 +17,9 @@ from render.scene import (
     RectLight,
     Scene,
     albedo_at,
+    box_face_normals,
+    box_faces,
+    box_from_corners,
     default_receiver,
     rect_vertices,
     rectangle_corners,
@@ -24,6 +28,7 @@ from render.scene import (
 
 __all__ = [
     "irradiance", "radiance", "radiance_from_irradiance", "Scene", "RectLight", "DiskLight", "PolygonLight", "PointLight",
-    "Receiver", "QuadOccluder", "BoxOccluder", "default_receiver", "receiver_points", "albedo_at",
+    "Receiver", "QuadOccluder", "PolygonOccluder", "BoxOccluder", "box_from_corners", "box_faces",
+    "box_face_normals", "default_receiver", "receiver_points", "albedo_at",
     "rect_vertices", "rectangle_corners",
 ]

@@ -146,19 +146,33 @@ class QuadOccluder:
 
 
 @_pytree
-class BoxOccluder:
-    """Opaque black axis-aligned box.
+class PolygonOccluder:
+    """Opaque black convex planar polygon.
 
     Attributes:
-        min_corner: minimum corner [m], shape (3,).
-        max_corner: maximum corner [m], shape (3,).
+        vertices: vertex positions [m], shape (M, 3), M >= 3, in order around
+            the boundary (either orientation).
     """
 
-    min_corner: Array
-    max_corner: Array
+    vertices: Array
 
 
-Occluder = Union[QuadOccluder, BoxOccluder]
+@_pytree
+class BoxOccluder:
+    """Opaque black box (a rectangular cuboid) in any orientation.
+
+    Attributes:
+        center: centre [m], shape (3,).
+        axes: orthonormal, right-handed box axes as rows [1], shape (3, 3).
+        size: edge lengths [m] along the three axes, shape (3,).
+    """
+
+    center: Array
+    axes: Array
+    size: Array
+
+
+Occluder = Union[QuadOccluder, PolygonOccluder, BoxOccluder]
 
 
 @_pytree
@@ -230,3 +244,32 @@ def albedo_at(receiver: Receiver, points: Array) -> Array:
         )
         rho = jnp.where(inside, receiver.patch_albedos[k], rho)
     return rho
+
+
+def box_from_corners(min_corner, max_corner) -> BoxOccluder:
+    """The axis-aligned box with the given minimum and maximum corners [m]."""
+    min_corner = jnp.asarray(min_corner)
+    max_corner = jnp.asarray(max_corner)
+    return BoxOccluder(center=0.5 * (min_corner + max_corner), axes=jnp.eye(3, dtype=min_corner.dtype),
+                       size=max_corner - min_corner)
+
+
+def box_faces(box: BoxOccluder) -> Array:
+    """The six faces of a box [m], shape (6, 4, 3), each counter-clockwise
+    about its outward normal; faces 2k and 2k + 1 are the -axis_k and +axis_k faces."""
+    faces = []
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        half_k = 0.5 * box.size[k] * box.axes[k]
+        # Outward normal +axis_k: corners ccw about axis_k use axes i then j.
+        plus = rectangle_corners(box.center + half_k, box.axes[k], box.axes[i],
+                                 jnp.stack([box.size[i], box.size[j]]))
+        minus = rectangle_corners(box.center - half_k, -box.axes[k], box.axes[j],
+                                  jnp.stack([box.size[j], box.size[i]]))
+        faces += [minus, plus]
+    return jnp.stack(faces)
+
+
+def box_face_normals(box: BoxOccluder) -> Array:
+    """Outward unit normals of :func:`box_faces`, shape (6, 3)."""
+    return jnp.stack([sign * box.axes[k] for k in range(3) for sign in (-1.0, 1.0)])

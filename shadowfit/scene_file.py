@@ -29,6 +29,7 @@ from render.scene import (
     Receiver,
     RectLight,
     Scene,
+    box_from_corners,
     receiver_points,
 )
 from shadowfit import _fields as fields
@@ -320,7 +321,7 @@ def _occluder(data, path, dtype):
                 f"{path}.min[{k}] must be < {path}.max[{k}] = {fields.show(data['max'][k])} m, "
                 f"got {fields.show(data['min'][k])}"
             )
-    return BoxOccluder(min_corner=_array(low, dtype), max_corner=_array(high, dtype))
+    return box_from_corners(_array(low, dtype), _array(high, dtype))
 
 
 def _rectangle(data, path):

@@ -115,8 +115,10 @@ def test_occluders_and_grid_parse():
     quad, box = scene.occluders
     assert isinstance(quad, QuadOccluder) and isinstance(box, BoxOccluder)
     np.testing.assert_array_equal(quad.size, np.float32([0.6, 0.4]))
-    np.testing.assert_allclose(box.min_corner, [-0.1, -0.1, 0.3])
-    assert box.max_corner.dtype == jnp.float32
+    np.testing.assert_allclose(box.center, [0.0, 0.0, 0.35], atol=1e-7)
+    np.testing.assert_allclose(box.size, [0.2, 0.2, 0.1], rtol=1e-6)
+    np.testing.assert_array_equal(box.axes, np.eye(3))
+    assert box.size.dtype == jnp.float32
     assert grid == Grid(x_range=(-1.5, 1.5), y_range=(-0.5, 2.0), n=(16, 8))
 
 
