@@ -24,16 +24,28 @@ class SceneError(ValueError):
 # --- polygon geometry ------------------------------------------------------------
 
 
-def check_convex_polygon(vertices, path, normal, normal_path):
+def polygon_vertices(value, path):
+    """A list of at least 3 vertices, each a list of 3 finite numbers in m, as a
+    float64 array of shape (K, 3). Only the reading: the geometry is checked by
+    :func:`check_convex_polygon`."""
+    items = list_of(value, path)
+    if len(items) < 3:
+        raise SceneError(f"{path} must have at least 3 vertices, got {len(items)}")
+    return np.stack([vector(v, f"{path}[{k}]", 3, "m") for k, v in enumerate(items)])
+
+
+def check_convex_polygon(vertices, path, normal=None, normal_path=None):
     """Check that vertices form a planar, strictly convex, simple polygon.
 
     Args:
         vertices: vertex positions [m], shape (K, 3), K >= 3.
         path: field path of the vertex list, for messages.
         normal: unit emitting normal [1], shape (3,), that the vertex order
-            must be counter-clockwise about (right-hand rule); None skips
-            that check.
-        normal_path: field path of ``normal``, for messages.
+            must be counter-clockwise about (right-hand rule); None accepts
+            either orientation (occluders, or lights whose right-hand rule
+            defines the normal).
+        normal_path: field path of ``normal``, for messages (unused when
+            ``normal`` is None).
 
     Raises:
         SceneError: repeated vertices, a vertex farther than

@@ -25,6 +25,7 @@ from render.scene import (
     DiskLight,
     PointLight,
     PolygonLight,
+    PolygonOccluder,
     QuadOccluder,
     Receiver,
     RectLight,
@@ -42,6 +43,8 @@ FORMAT_VERSION = 1
 DEFAULT_SCENE_PATH = Path(__file__).resolve().parent / "data" / "default_scene.json"  # package data
 DEFAULT_GRID = {"x_range": [-1.0, 1.0], "y_range": [-1.0, 1.0], "n": [64, 64]}  # m, m, count
 DEFAULT_RECEIVER = {"origin": [0.0, 0.0, 0.0], "normal": [0.0, 0.0, 1.0], "u_axis": [1.0, 0.0, 0.0]}
+BOX_CORNER_KEYS = ("min", "max")  # axis-aligned box
+BOX_FRAME_KEYS = ("center", "normal", "u_axis", "size")  # oriented box
 
 RADIANCE_UNIT = "W/(m^2 sr)"
 INTENSITY_UNIT = "W/sr"
@@ -254,10 +257,7 @@ def _disk_light(data, path, dtype):
 
 def _polygon_light(data, path, dtype):
     fields.object_keys(data, path, required=("shape", "vertices", "radiance"), optional=("normal",))
-    raw = fields.list_of(data["vertices"], f"{path}.vertices")
-    if len(raw) < 3:
-        raise SceneError(f"{path}.vertices must have at least 3 vertices, got {len(raw)}")
-    vertices = np.stack([fields.vector(v, f"{path}.vertices[{k}]", 3, "m") for k, v in enumerate(raw)])
+    vertices = fields.polygon_vertices(data["vertices"], f"{path}.vertices")
     normal = fields.unit_vector(data["normal"], f"{path}.normal") if "normal" in data else None
     fields.check_convex_polygon(vertices, f"{path}.vertices", normal, f"{path}.normal")
     return PolygonLight(vertices=_array(vertices, dtype), radiance=_array(_radiance(data, path), dtype))
@@ -299,20 +299,57 @@ def _patch(data, path):
 
 
 def _occluder(data, path, dtype):
-    kinds = ("quad", "box")
+    kinds = {"quad": _quad_occluder, "polygon": _polygon_occluder, "box": _box_occluder}
     if not isinstance(data, dict):
         raise SceneError(f"{path} must be a JSON object, got {fields.show(data)}")
     if "type" not in data:
         raise SceneError(f"{path}.type is required; one of {', '.join(kinds)}")
     kind = data["type"]
-    if kind not in kinds:
+    if not isinstance(kind, str) or kind not in kinds:
         raise SceneError(f"{path}.type must be one of {', '.join(kinds)}, got {fields.show(kind)}")
-    if kind == "quad":
-        fields.object_keys(data, path, required=("type", "center", "normal", "u_axis", "size"))
-        center, normal, u_axis, size = _rectangle(data, path)
-        return QuadOccluder(center=_array(center, dtype), normal=_array(normal, dtype),
-                            u_axis=_array(u_axis, dtype), size=_array(size, dtype))
-    fields.object_keys(data, path, required=("type", "min", "max"))
+    return kinds[kind](data, path, dtype)
+
+
+def _quad_occluder(data, path, dtype):
+    fields.object_keys(data, path, required=("type", "center", "normal", "u_axis", "size"))
+    center, normal, u_axis, size = _rectangle(data, path)
+    return QuadOccluder(center=_array(center, dtype), normal=_array(normal, dtype),
+                        u_axis=_array(u_axis, dtype), size=_array(size, dtype))
+
+
+def _polygon_occluder(data, path, dtype):
+    fields.object_keys(data, path, required=("type", "vertices"))
+    vertices = fields.polygon_vertices(data["vertices"], f"{path}.vertices")
+    fields.check_convex_polygon(vertices, f"{path}.vertices")  # either orientation: opaque, no front side
+    return PolygonOccluder(vertices=_array(vertices, dtype))
+
+
+def _box_occluder(data, path, dtype):
+    """Axis-aligned ``{min, max}`` or oriented ``{center, normal, u_axis, size}``;
+    the first form-specific key in the object picks the form."""
+    form_keys = [key for key in data if key in BOX_CORNER_KEYS + BOX_FRAME_KEYS]
+    if not form_keys:
+        raise SceneError(f"{path} (box) needs either min and max, or center, normal, u_axis and size")
+    corners = form_keys[0] in BOX_CORNER_KEYS
+    chosen, other = (BOX_CORNER_KEYS, BOX_FRAME_KEYS) if corners else (BOX_FRAME_KEYS, BOX_CORNER_KEYS)
+    for key in form_keys:
+        if key in other:
+            raise SceneError(
+                f"{path}.{key} cannot be combined with {path}.{form_keys[0]} (a box is given by either "
+                f"min and max, or center, normal, u_axis and size), got {fields.show(data[key])}"
+            )
+    fields.object_keys(data, path, required=("type",) + chosen)
+    return (_axis_aligned_box if corners else _oriented_box)(data, path, dtype)
+
+
+def _oriented_box(data, path, dtype):
+    center, normal, u_axis = _frame(data, path)
+    size = fields.positive_vector(data["size"], f"{path}.size", 3, "m")
+    axes = np.stack([u_axis, np.cross(normal, u_axis), normal])  # rows u, v = n x u, n: right-handed
+    return BoxOccluder(center=_array(center, dtype), axes=_array(axes, dtype), size=_array(size, dtype))
+
+
+def _axis_aligned_box(data, path, dtype):
     low = fields.vector(data["min"], f"{path}.min", 3, "m")
     high = fields.vector(data["max"], f"{path}.max", 3, "m")
     for k in range(3):
@@ -324,11 +361,17 @@ def _occluder(data, path, dtype):
     return box_from_corners(_array(low, dtype), _array(high, dtype))
 
 
-def _rectangle(data, path):
-    """Centre [m], unit normal, unit u axis orthogonal to it, positive size [m]."""
+def _frame(data, path):
+    """Centre [m], unit normal, unit u axis orthogonal to it (rectangles and oriented boxes)."""
     center = fields.vector(data["center"], f"{path}.center", 3, "m")
     normal = fields.unit_vector(data["normal"], f"{path}.normal")
     u_axis = fields.u_axis(data["u_axis"], f"{path}.u_axis", normal, f"{path}.normal")
+    return center, normal, u_axis
+
+
+def _rectangle(data, path):
+    """Centre [m], unit normal, unit u axis orthogonal to it, positive size [w, h] [m]."""
+    center, normal, u_axis = _frame(data, path)
     size = fields.positive_vector(data["size"], f"{path}.size", 2, "m")
     return center, normal, u_axis, size
 

@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from render.scene import BoxOccluder, DiskLight, PointLight, PolygonLight, QuadOccluder, RectLight
+from render.scene import (BoxOccluder, DiskLight, PointLight, PolygonLight, PolygonOccluder, QuadOccluder,
+                          RectLight)
 from shadowfit.scene_file import Grid, SceneError, load_default_scene, load_scene, scene_from_dict
 
 RECT = {"shape": "rect", "center": [0, 0, 1], "normal": [0, 0, -1], "u_axis": [1, 0, 0],
@@ -22,6 +23,11 @@ POLYGON = {"shape": "polygon", "vertices": SQUARE_CCW_DOWN, "radiance": 3.0, "no
 POINT = {"shape": "point", "position": [0.3, -0.2, 2.0], "intensity": 12.5}
 LIGHTS = {"rect": RECT, "disk": DISK, "polygon": POLYGON, "point": POINT}
 DTYPES = [jnp.float32, jnp.float64]
+BOX = {"type": "box", "min": [-0.1, -0.1, 0.3], "max": [0.1, 0.1, 0.4]}
+ORIENTED_BOX = {"type": "box", "center": [0, 0, 0.35], "normal": [0, 0, 1], "u_axis": [1, 0, 0],
+                "size": [0.2, 0.2, 0.1]}
+POLYGON_OCCLUDER = {"type": "polygon", "vertices": [[-0.2, -0.1, 0.6], [0.2, -0.1, 0.6], [0.0, 0.2, 0.6]]}
+QUAD = {"type": "quad", "center": [0, 0, 0.5], "normal": [0, 0, 1], "u_axis": [1, 0, 0], "size": [0.6, 0.6]}
 
 
 def _scene(light=RECT, **top):
@@ -115,11 +121,84 @@ def test_occluders_and_grid_parse():
     quad, box = scene.occluders
     assert isinstance(quad, QuadOccluder) and isinstance(box, BoxOccluder)
     np.testing.assert_array_equal(quad.size, np.float32([0.6, 0.4]))
-    np.testing.assert_allclose(box.center, [0.0, 0.0, 0.35], atol=1e-7)
-    np.testing.assert_allclose(box.size, [0.2, 0.2, 0.1], rtol=1e-6)
-    np.testing.assert_array_equal(box.axes, np.eye(3))
-    assert box.size.dtype == jnp.float32
     assert grid == Grid(x_range=(-1.5, 1.5), y_range=(-0.5, 2.0), n=(16, 8))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_axis_aligned_box_becomes_an_identity_frame_box(dtype):
+    box = scene_from_dict(_scene(occluders=[dict(BOX, min=[-0.1, -0.2, 0.3], max=[0.1, 0.4, 0.4])]), dtype)[0].occluders[0]
+    assert isinstance(box, BoxOccluder)
+    assert all(leaf.dtype == dtype for leaf in jax.tree_util.tree_leaves(box))
+    eps = float(jnp.finfo(dtype).eps)
+    np.testing.assert_allclose(box.center, [0.0, 0.1, 0.35], rtol=0, atol=4 * eps)
+    np.testing.assert_allclose(box.size, [0.2, 0.6, 0.1], rtol=4 * eps)
+    np.testing.assert_array_equal(box.axes, np.eye(3))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_oriented_box_axes_are_u_v_n(dtype):
+    data = _scene(occluders=[dict(ORIENTED_BOX, center=[0.2, -0.1, 0.5], normal=[0, 1, 0], u_axis=[1, 0, 0],
+                                  size=[0.3, 0.2, 0.1])])
+    box = scene_from_dict(data, dtype)[0].occluders[0]
+    assert isinstance(box, BoxOccluder)
+    assert all(leaf.dtype == dtype for leaf in jax.tree_util.tree_leaves(box))
+    np.testing.assert_array_equal(box.center, np.array([0.2, -0.1, 0.5], dtype))
+    np.testing.assert_array_equal(box.axes, [[1, 0, 0], [0, 0, -1], [0, 1, 0]])  # u, v = n x u, n
+    np.testing.assert_array_equal(box.size, np.array([0.3, 0.2, 0.1], dtype))
+
+
+def test_tilted_oriented_box_axes_are_orthonormal_and_right_handed():
+    normal = [0.0, -0.6, 0.8000004]  # unit within 1e-6: normalised
+    u_axis = [1.0, 3e-7, 0.0]  # orthogonal within 1e-6: orthonormalised
+    box = scene_from_dict(_scene(occluders=[dict(ORIENTED_BOX, normal=normal, u_axis=u_axis)]))[0].occluders[0]
+    axes = np.asarray(box.axes)
+    np.testing.assert_allclose(axes @ axes.T, np.eye(3), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.cross(axes[0], axes[1]), axes[2], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(axes[2], [0, -0.6, 0.8], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(axes[0], [1, 0, 0], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("clockwise", [False, True])
+def test_polygon_occluder_of_either_orientation_keeps_its_vertices(clockwise, dtype):
+    vertices = _regular_polygon(6, 0.25, 0.5, clockwise=clockwise)
+    occluder = scene_from_dict(_scene(occluders=[{"type": "polygon", "vertices": vertices}]), dtype)[0].occluders[0]
+    assert isinstance(occluder, PolygonOccluder)
+    assert occluder.vertices.dtype == dtype and occluder.vertices.shape == (6, 3)
+    np.testing.assert_array_equal(occluder.vertices, np.array(vertices, dtype))
+
+
+def test_polygon_occluder_within_planarity_tolerance_loads():
+    vertices = np.array(_regular_polygon(5, 1.0, 0.5))
+    vertices[2, 2] += 0.5e-9  # well inside 1e-9 x size of the best-fit plane
+    occluder = scene_from_dict(_scene(occluders=[{"type": "polygon", "vertices": vertices.tolist()}]))[0].occluders[0]
+    np.testing.assert_array_equal(occluder.vertices, vertices)
+
+
+def test_non_planar_polygon_occluder_names_the_farthest_vertex_and_its_distance():
+    vertices = np.array(_regular_polygon(5, 0.5, 0.3))
+    vertices[1, 2] += 0.01
+    relative = vertices - vertices.mean(axis=0)
+    plane_normal = np.linalg.svd(relative)[2][-1]  # least-squares plane through the centroid
+    distance = np.abs(relative @ plane_normal)  # m
+    k = int(np.argmax(distance))
+    with pytest.raises(SceneError) as caught:
+        scene_from_dict(_scene(occluders=[QUAD, {"type": "polygon", "vertices": vertices.tolist()}]))
+    message = str(caught.value)
+    assert "\n" not in message
+    assert message.startswith("occluders[1].vertices must be planar (distance from the best-fit plane <= 1e-9 x size")
+    assert message.endswith(f"got occluders[1].vertices[{k}] at {distance[k]:.3g} m")
+
+
+@pytest.mark.parametrize(("first", "second"), [("min", "center"), ("center", "max"), ("size", "min")])
+def test_mixed_box_forms_name_the_second_form_key(first, second):
+    values = {**BOX, **ORIENTED_BOX}
+    occluder = {"type": "box", first: values[first], second: values[second]}
+    message = (f"occluders[0].{second} cannot be combined with occluders[0].{first} (a box is given by either "
+               f"min and max, or center, normal, u_axis and size), got ")
+    with pytest.raises(SceneError, match=re.escape(message)) as caught:
+        scene_from_dict(_scene(occluders=[occluder]))
+    assert "\n" not in str(caught.value)
 
 
 def test_normals_within_tolerance_are_normalised():
@@ -185,14 +264,18 @@ def _polygon(vertices, **changes):
     return _scene(dict({"shape": "polygon", "vertices": vertices, "radiance": 1.0}, **changes))
 
 
+def _occluder(base=POLYGON_OCCLUDER, **changes):
+    """A scene whose occluders are QUAD and ``base`` with keys replaced (None removes a key)."""
+    occluder = {k: v for k, v in dict(base, **changes).items() if v is not None}
+    return _scene(occluders=[QUAD, occluder])
+
+
 def _receiver(**changes):
     data = _scene()
     data["receiver"].update(changes)
     return data
 
 
-BOX = {"type": "box", "min": [-0.1, -0.1, 0.3], "max": [0.1, 0.1, 0.4]}
-QUAD = {"type": "quad", "center": [0, 0, 0.5], "normal": [0, 0, 1], "u_axis": [1, 0, 0], "size": [0.6, 0.6]}
 NAN, INF = float("nan"), float("inf")
 
 BAD_SCENES = {
@@ -266,11 +349,64 @@ BAD_SCENES = {
                              "light.normal must be perpendicular to the polygon"),
     # occluders
     "unknown occluder type": (_scene(occluders=[{"type": "sphere"}]),
-                              'occluders[0].type must be one of quad, box, got "sphere"'),
+                              'occluders[0].type must be one of quad, polygon, box, got "sphere"'),
+    "occluder type not a string": (_scene(occluders=[{"type": ["box"]}]),
+                                   'occluders[0].type must be one of quad, polygon, box, got ["box"]'),
+    "missing occluder type": (_scene(occluders=[{"min": [0, 0, 0]}]),
+                              "occluders[0].type is required; one of quad, polygon, box"),
+    "polygon occluder two vertices": (_occluder(vertices=[[0, 0, 1], [1, 0, 1]]),
+                                      "occluders[1].vertices must have at least 3 vertices, got 2"),
+    "polygon occluder vertex not finite": (_occluder(vertices=[[0, 0, 1], [1, 0, 1], [1, NAN, 1]]),
+                                           "occluders[1].vertices[2][1] must be finite in m, got nan"),
+    "polygon occluder repeated vertex": (_occluder(vertices=[[0, 0, 1], [1, 0, 1], [1, 0, 1], [0, 1, 1]]),
+                                         "occluders[1].vertices[2] repeats occluders[1].vertices[1], "
+                                         "got [1.0, 0.0, 1.0] m"),
+    "polygon occluder collinear vertex": (_occluder(vertices=[[0, 0, 1], [0.5, 0, 1], [1, 0, 1], [0, 1, 1]]),
+                                          "occluders[1].vertices[1] is collinear with its neighbours "
+                                          "(degenerate polygon), got [0.5, 0.0, 1.0] m"),
+    "polygon occluder non-planar": (_occluder(vertices=[[0, 0, 1], [1, 0, 1], [1, 1, 1.01], [0, 1, 1]]),
+                                    "occluders[1].vertices must be planar (distance from the best-fit plane "
+                                    "<= 1e-9 x size = 7.07e-10 m), got occluders[1].vertices["),
+    "polygon occluder non-convex": (_occluder(vertices=[[0, 0, 1], [2, 0, 1], [1, 0.5, 1], [2, 2, 1], [0, 2, 1]]),
+                                    "occluders[1].vertices must form a convex polygon, got a reflex turn at "
+                                    "occluders[1].vertices[2] = [1.0, 0.5, 1.0] m"),
+    "polygon occluder non-convex clockwise": (_occluder(vertices=[[0, 2, 1], [2, 2, 1], [1, 1.5, 1], [2, 0, 1],
+                                                                  [0, 0, 1]]),  # the case above mirrored
+                                              "occluders[1].vertices must form a convex polygon, got a reflex turn "
+                                              "at occluders[1].vertices[2] = [1.0, 1.5, 1.0] m"),
+    "polygon occluder bow tie": (_occluder(vertices=[[0, 0, 1], [1, 1, 1], [1, 0, 1], [0, 1, 1]]),
+                                 "occluders[1].vertices enclose no area (self-intersecting polygon), got area 0 m^2"),
+    "polygon occluder pentagram": (_occluder(vertices=[_regular_polygon(5, 1.0, 1.0)[k] for k in (0, 2, 4, 1, 3)]),
+                                   "occluders[1].vertices must form a simple polygon, got a vertex order that "
+                                   "winds 2 times"),
+    "polygon occluder with a normal": (_occluder(normal=[0, 0, 1]), 'occluders[1]: unknown key "normal"'),
+    "oriented box zero size": (_occluder(ORIENTED_BOX, size=[0.2, 0, 0.1]), "occluders[1].size[1] must be > 0 m, got 0"),
+    "oriented box negative size": (_occluder(ORIENTED_BOX, size=[0.2, 0.2, -0.1]),
+                                   "occluders[1].size[2] must be > 0 m, got -0.1"),
+    "oriented box size of 2": (_occluder(ORIENTED_BOX, size=[0.2, 0.2]),
+                               "occluders[1].size must be a list of 3 numbers in m, got [0.2, 0.2]"),
+    "oriented box normal not unit": (_occluder(ORIENTED_BOX, normal=[0, 0, 1.01]),
+                                     "occluders[1].normal must be a unit vector (|n| = 1 within 1e-6), "
+                                     "got [0, 0, 1.01] (|n| = 1.01)"),
+    "oriented box u_axis not orthogonal": (_occluder(ORIENTED_BOX, u_axis=[0.8, 0, 0.6]),
+                                           "occluders[1].u_axis must be orthogonal to occluders[1].normal "
+                                           "(|u.n| <= 1e-6), got [0.8, 0, 0.6] (u.n = 0.6)"),
+    "oriented box missing u_axis": (_occluder(ORIENTED_BOX, u_axis=None), "occluders[1].u_axis is required"),
+    "box min with center": (_occluder(BOX, center=[0, 0, 0.35]),
+                            "occluders[1].center cannot be combined with occluders[1].min (a box is given by either "
+                            "min and max, or center, normal, u_axis and size), got [0, 0, 0.35]"),
+    "box center with max": (_occluder(ORIENTED_BOX, max=[1, 1, 1]),
+                            "occluders[1].max cannot be combined with occluders[1].center (a box is given by either "
+                            "min and max, or center, normal, u_axis and size), got [1, 1, 1]"),
+    "box without either form": (_scene(occluders=[{"type": "box"}]),
+                                "occluders[0] (box) needs either min and max, or center, normal, u_axis and size"),
+    "box max only": (_occluder(BOX, min=None), "occluders[1].min is required"),
     "quad size": (_scene(occluders=[dict(QUAD, size=[0.6, -0.2])]), "occluders[0].size[1] must be > 0 m, got -0.2"),
     "quad normal": (_scene(occluders=[dict(QUAD, normal=[0, 0, 0.5])]), "occluders[0].normal must be a unit vector"),
-    "box min >= max": (_scene(occluders=[QUAD, dict(BOX, min=[-0.1, -0.1, 0.5])]),
-                       "occluders[1].min[2] must be < occluders[1].max[2] = 0.4 m, got 0.5"),
+    "box min > max": (_occluder(BOX, min=[-0.1, -0.1, 0.5]),
+                      "occluders[1].min[2] must be < occluders[1].max[2] = 0.4 m, got 0.5"),
+    "box min == max": (_occluder(BOX, min=[0.1, -0.1, 0.3]),
+                       "occluders[1].min[0] must be < occluders[1].max[0] = 0.1 m, got 0.1"),
     # grid
     "grid n zero": (_scene(grid={"n": [0, 4]}), "grid.n[0] must be a positive integer, got 0"),
     "grid n fractional": (_scene(grid={"n": [4, 4.5]}), "grid.n[1] must be a positive integer, got 4.5"),
@@ -332,7 +468,8 @@ def test_the_example_in_docs_scene_md_loads():
     text = (Path(__file__).resolve().parents[2] / "docs" / "scene.md").read_text()
     example = re.search(r"```json\n(.*?)```", text, re.S).group(1)
     scene, grid = scene_from_dict(json.loads(example))
-    assert isinstance(scene.light, RectLight) and len(scene.occluders) == 2
+    assert isinstance(scene.light, RectLight)
+    assert [type(o) for o in scene.occluders] == [QuadOccluder, PolygonOccluder, BoxOccluder, BoxOccluder]
     assert grid.n == (64, 64)
 
 
@@ -354,7 +491,7 @@ FULL_SCENE = _scene(
     dict(POLYGON, vertices=_regular_polygon(5, 0.3, 1.0)),
     receiver={"origin": [0, 0, 0], "normal": [0, 0, 1], "u_axis": [1, 0, 0], "albedo": 0.8,
               "patches": [{"center": [0, 0], "size": [0.2, 0.2], "albedo": 0.9}]},
-    occluders=[dict(QUAD), dict(BOX)], grid={"x_range": [-1, 1], "y_range": [-1, 1], "n": [4, 4]},
+    occluders=[dict(QUAD), dict(BOX), dict(ORIENTED_BOX), dict(POLYGON_OCCLUDER)], grid={"x_range": [-1, 1], "y_range": [-1, 1], "n": [4, 4]},
     description="all keys", format_version=1,
 )
 
