@@ -6,6 +6,8 @@ and differentiates; the float dtype follows the inputs.
 """
 
 from render.irradiance import irradiance, radiance, radiance_from_irradiance
+from render.montecarlo import irradiance_mc, irradiance_mc_with_error
+from render.raytrace import segment_visible, visible
 from render.scene import (
     BoxOccluder,
     PolygonOccluder,
@@ -31,4 +33,5 @@ __all__ = [
     "Receiver", "QuadOccluder", "PolygonOccluder", "BoxOccluder", "box_from_corners", "box_faces",
     "box_face_normals", "default_receiver", "receiver_points", "albedo_at",
     "rect_vertices", "rectangle_corners",
+    "irradiance_mc", "irradiance_mc_with_error", "visible", "segment_visible",
 ]
