@@ -27,11 +27,14 @@ References:
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from render import quadrature
-from render._vector import cross, dot, norm, normalize, safe_arctan2
+from render._soa import along, cross, dot
+from render._vector import safe_arctan2
 
 # Below this u = tan^2(theta) the series of atan(sqrt(u))/sqrt(u) is summed
 # (6 terms; the first omitted term is < u^6/13 ~ 8e-20 relative).
@@ -50,8 +53,8 @@ def edge_integral(a, b, normal):
     """Contour integral of n . (v x dv) / |v|^2 along the segment a -> b.
 
     Args:
-        a: start of the segment relative to the receiver point [m], (..., 3).
-        b: end of the segment relative to the receiver point [m], (..., 3).
+        a: start of the segment relative to the receiver point [m], (3, ...).
+        b: end of the segment relative to the receiver point [m], (3, ...).
         normal: receiver normal n [1], (3,).
 
     Returns:
@@ -95,8 +98,8 @@ def edge_split(a, b, normal):
     value 2 pi w and only the small R terms are summed.
 
     Args:
-        a: start of the segment relative to the receiver point [m], (..., 3).
-        b: end of the segment relative to the receiver point [m], (..., 3).
+        a: start of the segment relative to the receiver point [m], (3, ...).
+        b: end of the segment relative to the receiver point [m], (3, ...).
         normal: receiver normal n [1], (3,).
 
     Returns:
@@ -104,11 +107,11 @@ def edge_split(a, b, normal):
     """
     za = dot(a, normal)
     zb = dot(b, normal)
-    a_p = a - za[..., None] * normal
-    b_p = b - zb[..., None] * normal
+    a_p = a - along(za, normal)
+    b_p = b - along(zb, normal)
     c = cross(a, b)
     cz = dot(c, normal)
-    c_t = c - cz[..., None] * normal
+    c_t = c - along(cz, normal)
     s_t = dot(c_t, c_t)
     d_p = dot(a_p, b_p)
     d = d_p + za * zb
@@ -176,75 +179,97 @@ CANCELLATION_LIMIT = 50.0
 WINDING_TOLERANCE = 1e-3
 
 
-def clip_to_horizon(offsets, apex, normal):
-    """Boundary of a convex polygon clipped to the receiver's half-space.
+class Segments(NamedTuple):
+    """A closed contour as a fixed number of directed segments.
 
-    The polygon's vertices relative to the receiver point are
-    ``apex + offsets[k]``; keeping the offsets from the light's centre
-    separate keeps a small light's shape exact far from the point.
+    Component-first fields (see :mod:`render._soa`): ``starts[k]`` and
+    ``ends[k]`` have shape (3, N) (or broadcast to it), ``present[k]`` shape
+    (N,) or (). Absent segments hold arbitrary finite values and must be
+    masked by every consumer: with fused multiply-add, a x a need not round
+    to 0. Clipping a convex contour adds one segment (the closing chord), so
+    the size stays static under jit and vmap.
+    """
+
+    starts: tuple
+    ends: tuple
+    present: tuple
+
+
+def polygon_segments(vertices) -> Segments:
+    """The contour v_0 -> v_1 -> ... -> v_0 of a sequence of vertex fields (3, ...)."""
+    vertices = tuple(vertices)
+    ends = vertices[1:] + vertices[:1]
+    return Segments(vertices, ends, tuple(jnp.asarray(True) for _ in vertices))
+
+
+def clip(segments: Segments, height) -> Segments:
+    """Clip a convex contour to the half-space height(p) >= 0.
 
     Args:
-        offsets: vertices relative to the light's centre [m], (K, 3).
-        apex: the light's centre relative to the receiver point [m], (3,).
-        normal: receiver normal n [1], (3,); the kept side is n . v >= 0.
+        segments: the contour.
+        height: function of a point field (3, N) returning a signed height
+            (N,); kept where >= 0. It must be affine in p.
 
     Returns:
-        (starts, ends, present): starts and ends (K + 1, 3), relative to the
-        light's centre, of the clipped part of every original edge and, last,
-        of the chord along the horizon that closes the clipped polygon;
-        ``present`` (K + 1,) is False for the segments that do not exist (an
-        edge wholly below the horizon, the chord when nothing is clipped).
-        Fixed size, so it jits and vmaps. Callers must mask absent segments
-        explicitly: with fused multiply-add, a x a need not round to 0.
+        The clipped contour: every segment cut to the kept side (absent if
+        wholly outside), plus last the chord from the exit point to the entry
+        point along the plane (absent when nothing is cut).
     """
-    nxt = jnp.roll(offsets, -1, axis=0)
-    h = dot(apex, normal) + offsets @ normal
-    h_next = jnp.roll(h, -1)
-    a_in = h >= 0
-    b_in = h_next >= 0
-    crosses = a_in != b_in
-    t = jnp.where(crosses, h / jnp.where(crosses, h - h_next, 1.0), 0.0)
-    hit = offsets + t[:, None] * (nxt - offsets)
-    keep = (a_in | b_in)[:, None]
-    starts = jnp.where(keep, jnp.where(a_in[:, None], offsets, hit), offsets)
-    ends = jnp.where(keep, jnp.where(b_in[:, None], nxt, hit), offsets)
-    exits = a_in & ~b_in
-    exit_point = jnp.sum(jnp.where(exits[:, None], hit, 0.0), axis=0)
-    entry_point = jnp.sum(jnp.where((~a_in & b_in)[:, None], hit, 0.0), axis=0)
-    return (
-        jnp.concatenate([starts, exit_point[None]], axis=0),
-        jnp.concatenate([ends, entry_point[None]], axis=0),
-        jnp.concatenate([a_in | b_in, jnp.any(exits)[None]]),
-    )
+    starts, ends, present = [], [], []
+    exit_point = entry_point = 0.0
+    cut = jnp.asarray(False)
+    for a, b, here in zip(*segments):
+        h_a, h_b = height(a), height(b)
+        a_in, b_in = h_a >= 0, h_b >= 0
+        crosses = a_in != b_in
+        t = jnp.where(crosses, h_a / jnp.where(crosses, h_a - h_b, 1.0), 0.0)
+        hit = a + t * (b - a)
+        starts.append(jnp.where(a_in, a, hit))
+        ends.append(jnp.where(b_in, b, hit))
+        present.append(here & (a_in | b_in))
+        exits = here & a_in & ~b_in
+        exit_point = exit_point + jnp.where(exits, hit, 0.0)
+        entry_point = entry_point + jnp.where(here & ~a_in & b_in, hit, 0.0)
+        cut = cut | exits
+    zero = jnp.zeros_like(starts[0])
+    starts.append(exit_point + zero)
+    ends.append(entry_point + zero)
+    present.append(cut)
+    return Segments(tuple(starts), tuple(ends), tuple(present))
 
 
-def polygon_normal(vertices):
-    """Unit normal of a planar polygon by Newell's method; (K, 3) -> (3,)."""
-    return normalize(jnp.sum(cross(vertices, jnp.roll(vertices, -1, axis=0)), axis=0))
+def horizon(normal, base=0.0):
+    """Height above the receiver's tangent plane, base + n . p, for :func:`clip`."""
+    return lambda p: base + dot(normal, p)
 
 
-def _plain_sum(vertices_rel, normal):
-    """sum_k T_k over the clipped polygon, and sum_k |T_k| (its rounding scale)."""
-    starts, ends, present = clip_to_horizon(vertices_rel, jnp.zeros(3, vertices_rel.dtype), normal)
-    terms = jnp.where(present, edge_integral(starts, ends, normal), 0.0)
-    return jnp.sum(terms), jnp.sum(jnp.abs(terms))
+def plain_sum(segments: Segments, normal):
+    """sum_k T_k over a contour, and sum_k |T_k| (its rounding scale)."""
+    total = scale = 0.0
+    for a, b, here in zip(*segments):
+        term = jnp.where(here, edge_integral(a, b, normal), 0.0)
+        total = total + term
+        scale = scale + jnp.abs(term)
+    return total, scale
 
 
-def _split_sum(vertices_rel, normal):
-    """2 pi w + sum_k R_k over the clipped polygon, its rounding scale, and
-    whether the W sum is a whole number w of turns (else the split is void)."""
-    starts, ends, present = clip_to_horizon(vertices_rel, jnp.zeros(3, vertices_rel.dtype), normal)
-    w, r = edge_split(starts, ends, normal)
-    r = jnp.where(present, r, 0.0)
-    w_sum = jnp.sum(jnp.where(present, w, 0.0))
+def split_sum(segments: Segments, normal):
+    """2 pi w + sum_k R_k over a contour, its rounding scale, and whether the
+    W sum is a whole number w of turns (else the split is void)."""
+    w_sum = r_sum = r_scale = 0.0
+    for a, b, here in zip(*segments):
+        w, r = edge_split(a, b, normal)
+        r = jnp.where(here, r, 0.0)
+        w_sum = w_sum + jnp.where(here, w, 0.0)
+        r_sum = r_sum + r
+        r_scale = r_scale + jnp.abs(r)
     turns = jnp.round(w_sum / (2 * jnp.pi))
     whole = jnp.abs(w_sum - 2 * jnp.pi * turns) < WINDING_TOLERANCE
-    total = 2 * jnp.pi * turns + jnp.sum(r)
-    return total, 2 * jnp.pi * jnp.abs(turns) + jnp.sum(jnp.abs(r)), whole
+    return 2 * jnp.pi * turns + r_sum, 2 * jnp.pi * jnp.abs(turns) + r_scale, whole
 
 
-def _contour_sum(vertices_rel, normal):
-    """Edge-integral sum of the clipped polygon in its better conditioned form.
+def contour_sum(segments: Segments, normal):
+    """Edge-integral sum of a contour in its better conditioned form.
 
     Plain: sum_k T_k. Split: 2 pi w + sum_k R_k. Each sum's rounding error is
     about eps times the sum of its terms' magnitudes; where the plain sum
@@ -253,18 +278,18 @@ def _contour_sum(vertices_rel, normal):
     smaller magnitude ratio is returned.
 
     Args:
-        vertices_rel: light vertices relative to each receiver point,
-            (N, K, 3), in any length unit (the sum is scale-invariant).
+        segments: the contour, relative to each receiver point, in any length
+            unit (the sum is scale-invariant), fields of shape (3, N).
         normal: receiver normal [1], (3,).
 
     Returns:
         The sum [1], (N,).
     """
-    plain, plain_scale = jax.vmap(_plain_sum, in_axes=(0, None))(vertices_rel, normal)
+    plain, plain_scale = plain_sum(segments, normal)
     ill = plain_scale > CANCELLATION_LIMIT * jnp.abs(plain)
 
     def with_split():
-        split, split_scale, whole = jax.vmap(_split_sum, in_axes=(0, None))(vertices_rel, normal)
+        split, split_scale, whole = split_sum(segments, normal)
         better = whole & (split_scale * jnp.abs(plain) < plain_scale * jnp.abs(split))
         return jnp.where(better, split, plain)
 
@@ -275,17 +300,47 @@ def _cubature(offsets, apex, normal, light_normal):
     """Integral of cos(theta_x) cos(theta_y) / r^2 over the clipped polygon [1].
 
     Signed fan of triangles (centre, start_k, end_k) over the clipped
-    boundary, each integrated with a degree-9 conical product rule.
+    boundary, each integrated with a degree-9 conical product rule. The
+    vertices stay offsets from the light's centre (3, 1) and ``apex`` is the
+    centre relative to each point (3, N), so a small light keeps its shape.
     """
-    starts, ends, present = clip_to_horizon(offsets, apex, normal)
-    bary = jnp.asarray(_FAR_BARY, offsets.dtype)
-    weights = jnp.asarray(_FAR_WEIGHTS, offsets.dtype)
-    # points[k, j] = centre + bary1 * start_k + bary2 * end_k, relative to x
-    pts = apex + (bary[None, :, 1, None] * starts[:, None, :] + bary[None, :, 2, None] * ends[:, None, :])
-    area = jnp.where(present, 0.5 * dot(cross(starts, ends), light_normal), 0.0)
-    r2 = dot(pts, pts)
-    f = dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2)
-    return jnp.sum(area * (f @ weights))
+    segments = clip(polygon_segments(offsets), horizon(normal, dot(normal, apex)))
+    bary = jnp.asarray(_FAR_BARY, apex.dtype)[:, :, None]  # (Q, 3, 1)
+    weights = jnp.asarray(_FAR_WEIGHTS, apex.dtype)[:, None]  # (Q, 1)
+    total = 0.0
+    for start, end, here in zip(*segments):
+        area = jnp.where(here, 0.5 * dot(cross(start, end), light_normal), 0.0)
+        # Quadrature points relative to x, (3, Q, N).
+        pts = apex[:, None] + bary[:, 1] * start[:, None] + bary[:, 2] * end[:, None]
+        r2 = dot(pts, pts)
+        f = dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2)
+        total = total + area * jnp.sum(weights * f, axis=0)
+    return total
+
+
+def polygon_normal(vertices):
+    """Unit normal of a planar polygon by Newell's method; (K, 3) -> (3,)."""
+    total = jnp.sum(jnp.cross(vertices, jnp.roll(vertices, -1, axis=0)), axis=0)
+    length = jnp.sqrt(jnp.sum(total * total))
+    return total / jnp.where(length > 0, length, 1.0)
+
+
+def _norm(v):
+    """|v| of a field (3, ...), with a finite gradient at 0."""
+    sq = dot(v, v)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def relative_vertices(center, offsets, points_t, in_front, stand_in):
+    """Light vertices relative to each point, (K,) fields (3, N), with stand-ins
+    where a point is not in front. Near the light they are differences of
+    positions (exact for nearby points, Sterbenz)."""
+    vertices = []
+    for k in range(offsets.shape[0]):
+        rel = (center + offsets[k])[:, None] - points_t
+        vertices.append(jnp.where(in_front, rel, (offsets[k] - stand_in)[:, None]))
+    return vertices
 
 
 def polygon_irradiance(center, offsets, radiance, points, normal):
@@ -304,37 +359,34 @@ def polygon_irradiance(center, offsets, radiance, points, normal):
         the light's plane or sees none of the light above its horizon.
     """
     light_normal = polygon_normal(offsets)
-    light_radius = jnp.max(norm(offsets))
+    light_radius = jnp.max(jnp.sqrt(jnp.sum(offsets * offsets, axis=-1)))
 
-    apex = center[None, :] - points  # (N, 3)
+    points_t = points.T  # (3, N), see render._soa
+    apex = center[:, None] - points_t
     in_front = dot(apex, light_normal) < 0
-    far = light_radius < FAR_FIELD_RATIO * norm(apex)
+    far = light_radius < FAR_FIELD_RATIO * _norm(apex)
 
     # Points not in front get a stand-in point in front so that no branch
     # can produce NaN (which would leak into gradients through the where).
     # The cubature is evaluated only where it is used, elsewhere on a
     # stand-in far in front (near points would overflow 1/r^4).
     stand_in = light_radius * light_normal
-    apex = jnp.where(in_front[:, None], apex, -stand_in[None])
+    apex = jnp.where(in_front, apex, -stand_in[:, None])
     use_far = far & in_front
-    apex_far = jnp.where(use_far[:, None], apex, -(2.0 / FAR_FIELD_RATIO) * stand_in[None])
+    apex_far = jnp.where(use_far, apex, -(2.0 / FAR_FIELD_RATIO) * stand_in[:, None])
 
     # Both estimates are invariant under a common scaling of all lengths:
     # evaluate them in units of each point's distance to the light, so that
     # nothing underflows or overflows (float32 at micrometre scales).
-    unit = jnp.maximum(norm(apex), light_radius)[:, None]
-    unit_far = norm(apex_far)[:, None]
-    # Near the light the vertices relative to the point are formed as
-    # differences of positions (exact for nearby points, Sterbenz); far away
-    # the cubature keeps the light's shape as offsets from its centre.
-    vertices_rel = (center + offsets)[None] - points[:, None, :]
-    vertices_rel = jnp.where(in_front[:, None, None], vertices_rel, offsets[None] - stand_in)
-    exact = -0.5 * _contour_sum(vertices_rel / unit[:, None], normal)
+    unit = jnp.maximum(_norm(apex), light_radius)
+    unit_far = _norm(apex_far)
+    vertices = relative_vertices(center, offsets, points_t, in_front, stand_in)
+    segments = clip(polygon_segments([v / unit for v in vertices]), horizon(normal))
+    exact = -0.5 * contour_sum(segments, normal)
     cubed = jax.lax.cond(
         jnp.any(use_far),
-        lambda: jax.vmap(_cubature, in_axes=(0, 0, None, None))(
-            offsets[None] / unit_far[:, None], apex_far / unit_far, normal, light_normal
-        ),
+        lambda: _cubature([offsets[k][:, None] / unit_far for k in range(offsets.shape[0])],
+                          apex_far / unit_far, normal, light_normal),
         lambda: jnp.zeros(points.shape[:1], points.dtype),
     )
     factor = jnp.where(far, cubed, exact)

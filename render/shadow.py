@@ -1,0 +1,468 @@
+"""Exact irradiance with opaque convex occluders: soft shadows without noise.
+
+Seen from a receiver point x, an opaque convex polygon blocks the set of
+directions of its own cone (the cone from x over the polygon). The light
+x sees is the light's cone minus the union of the occluders' cones, cut to
+the part between x and the light's plane. Every piece is a convex cone over
+a planar contour, and Lambert's edge formula needs only the directions of
+the contour's vertices, not their depths: so an occluder polygon clipped by
+
+  * the light's plane (only the part in front of the light can block),
+  * the planes through x and each light edge, and x's tangent plane
+
+is exactly the contour of the blocked part of the light. Its irradiance is
+subtracted from the closed-form unoccluded value. A box is the union of its
+faces that face x; their cones tile the box's cone without overlap. Several
+occluders are combined by inclusion-exclusion over the occluders: the cone
+of an intersection is one piece's clipped contour clipped again by the
+planes of the other pieces (their edge planes and the chord where the light
+plane cut them). Every array has a fixed size, so all of this jits, vmaps
+and differentiates; the penumbra's dependence on the light's size and
+position and on the occluders' geometry flows through the clipped vertices.
+
+Work follows what each point sees. Cheap tests on every point find the
+occluders that can reach it (bounding cones that overlap the light's) and
+the points in umbra (every ray to a light vertex hits one convex occluder:
+the result is exactly 0). Only the remaining points are gathered, in
+chunks, into the clipping kernel; the kernel skips the pieces and the
+intersections that no point of the chunk can see. A scene without
+occluders runs the unoccluded renderer alone, and a point that no occluder
+reaches gets exactly the unoccluded value.
+
+The union of more than one occluder costs 2^m - 1 intersection terms for m
+occluders that overlap as seen from some point of a chunk.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from render import polygon as poly
+from render._soa import cross, dot
+from render.scene import BoxOccluder, PolygonOccluder, QuadOccluder, box_face_normals, box_faces, quad_vertices
+
+# Points per chunk of the clipping kernel.
+CHUNK = 512
+# A chord from the light-plane cut that subtends less than this angle [rad]
+# is not used as a clipping plane (its plane would be rounding noise); the
+# region it would cut off is smaller than its angle.
+CHORD_ANGLE_MIN = 1e-10
+# Added to the reach test's angular bound [rad] against rounding.
+REACH_MARGIN = 1e-6
+
+
+class Piece(NamedTuple):
+    """One convex planar part of an occluder, in world coordinates.
+
+    Attributes:
+        vertices: (M, 3) [m], counter-clockwise about ``normal``.
+        normal: unit normal (3,) [1].
+        one_sided: True for a box face, which blocks only from the side its
+            outward ``normal`` points to (the back faces are hidden behind
+            the front ones).
+    """
+
+    vertices: jax.Array
+    normal: jax.Array
+    one_sided: bool
+
+
+class Bounds(NamedTuple):
+    """Bounding sphere of an occluder: centre (3,) [m], radius [m]."""
+
+    center: jax.Array
+    radius: jax.Array
+
+
+def occluder_pieces(occluder) -> list[Piece]:
+    """The convex pieces whose cones tile the occluder's cone."""
+    if isinstance(occluder, QuadOccluder):
+        return [Piece(quad_vertices(occluder), occluder.normal, False)]
+    if isinstance(occluder, PolygonOccluder):
+        return [Piece(occluder.vertices, poly.polygon_normal(occluder.vertices), False)]
+    if isinstance(occluder, BoxOccluder):
+        faces, normals = box_faces(occluder), box_face_normals(occluder)
+        return [Piece(faces[k], normals[k], True) for k in range(6)]
+    raise TypeError(f"unknown occluder type {type(occluder).__name__}")
+
+
+def occluder_bounds(occluder) -> Bounds:
+    """A sphere containing the occluder."""
+    if isinstance(occluder, QuadOccluder):
+        return Bounds(occluder.center, 0.5 * jnp.sqrt(jnp.sum(occluder.size**2)))
+    if isinstance(occluder, PolygonOccluder):
+        centroid = jnp.mean(occluder.vertices, axis=0)
+        return Bounds(centroid, jnp.max(jnp.sqrt(jnp.sum((occluder.vertices - centroid) ** 2, axis=-1))))
+    if isinstance(occluder, BoxOccluder):
+        return Bounds(occluder.center, 0.5 * jnp.sqrt(jnp.sum(occluder.size**2)))
+    raise TypeError(f"unknown occluder type {type(occluder).__name__}")
+
+
+# --- per-point classification (every point, cheap) --------------------------------
+
+
+def _norm(v):
+    sq = dot(v, v)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def _half_angle(radius, distance):
+    """Half-angle [rad] of the cone from a point over a sphere; pi where inside."""
+    inside = distance <= radius
+    ratio = jnp.where(inside, 0.0, radius / jnp.where(inside, 1.0, distance))
+    return jnp.where(inside, jnp.pi, jnp.arcsin(ratio))
+
+
+def reaches(bounds: Bounds, light_center, light_radius, light_normal, points_t, normal):
+    """Whether the occluder can block any ray from each point to the light, (N,).
+
+    Conservative: True unless the bounding cones of the occluder and of the
+    light do not overlap, or the occluder lies wholly behind the light's
+    plane or below the point's horizon.
+    """
+    to_light = light_center[:, None] - points_t
+    to_occluder = bounds.center[:, None] - points_t
+    d_light, d_occluder = _norm(to_light), _norm(to_occluder)
+    between = poly.safe_arctan2(_norm(cross(to_light, to_occluder)), dot(to_light, to_occluder))
+    overlap = between <= _half_angle(light_radius, d_light) + _half_angle(bounds.radius, d_occluder) + REACH_MARGIN
+    in_front_of_light = dot(light_normal, bounds.center - light_center) > -bounds.radius
+    above_horizon = dot(normal, to_occluder) > -bounds.radius
+    return overlap & in_front_of_light & above_horizon
+
+
+def _segment_hits_polygon(piece: Piece, points_t, targets):
+    """Whether the segment x -> target (target relative to x) meets the
+    (closed) polygon at a parameter 0 < t <= 1; fields (3, N) -> (N,)."""
+    n = piece.normal
+    depth = dot(n, piece.vertices[0][:, None] - points_t)  # n . (q0 - x)
+    slope = dot(n, targets)
+    ok = slope != 0
+    t = depth / jnp.where(ok, slope, 1.0)
+    ok = ok & (t > 0) & (t <= 1)
+    hit = points_t + t * targets
+    m = piece.vertices.shape[0]
+    for j in range(m):
+        q, q_next = piece.vertices[j], piece.vertices[(j + 1) % m]
+        inward = jnp.cross(n, q_next - q)
+        ok = ok & (dot(inward, hit - q[:, None]) >= 0)
+    return ok
+
+
+def _segment_hits_box(box: BoxOccluder, points_t, targets):
+    """Whether the segment x -> target meets the closed box (slab method), (N,)."""
+    t_near = jnp.full(points_t.shape[1:], -jnp.inf, points_t.dtype)
+    t_far = jnp.full(points_t.shape[1:], jnp.inf, points_t.dtype)
+    rel = points_t - box.center[:, None]
+    for k in range(3):
+        origin = dot(box.axes[k], rel)
+        direction = dot(box.axes[k], targets)
+        half = 0.5 * box.size[k]
+        moving = direction != 0
+        inv = 1.0 / jnp.where(moving, direction, 1.0)
+        t1, t2 = (-half - origin) * inv, (half - origin) * inv
+        inside_slab = jnp.abs(origin) <= half
+        t_near = jnp.where(moving, jnp.maximum(t_near, jnp.minimum(t1, t2)),
+                           jnp.where(inside_slab, t_near, jnp.inf))
+        t_far = jnp.where(moving, jnp.minimum(t_far, jnp.maximum(t1, t2)),
+                          jnp.where(inside_slab, t_far, -jnp.inf))
+    return (t_near <= t_far) & (t_far >= 0) & (t_near <= 1)
+
+
+def segment_blocked(occluder, points_t, targets):
+    """Whether the occluder meets the segment from each point x to x + target, (N,)."""
+    if isinstance(occluder, BoxOccluder):
+        return _segment_hits_box(occluder, points_t, targets)
+    (piece,) = occluder_pieces(occluder)
+    return _segment_hits_polygon(piece, points_t, targets)
+
+
+def covers(occluder, light_vertices, points_t):
+    """Whether the convex occluder hides every light vertex from each point,
+    hence (by convexity) the whole light: the point is in umbra. (N,)."""
+    hidden = jnp.asarray(True)
+    for vertex in light_vertices:
+        hidden = hidden & segment_blocked(occluder, points_t, vertex[:, None] - points_t)
+    return hidden
+
+
+# --- the clipping kernel (points that need it, in chunks) -------------------------
+#
+# A contour is held as arrays over a fixed number S of segment slots:
+# starts and ends (S, 3, C), present (S, C), for a chunk of C points. Each
+# slot is a contiguous (3, C) block (fast element-wise code, see
+# render._soa), and clipping scans over the planes so that the compiled
+# program does not grow with their number. A plane is a height
+# h(p) = m . p + b, kept where h >= 0, with m (3, C) and b (C,).
+
+
+class PieceArrays(NamedTuple):
+    """All pieces of all occluders, padded to M vertices.
+
+    Attributes:
+        vertices: (P, M, 3) [m]; a piece with fewer vertices repeats its last.
+        normals: (P, 3) unit normals, vertices ccw about them.
+        one_sided: (P,) bool, True for box faces.
+        edges: (P, M) bool, False for the padding edges.
+        owner: (P,) int, the occluder each piece belongs to (NumPy, static).
+    """
+
+    vertices: jax.Array
+    normals: jax.Array
+    one_sided: jax.Array
+    edges: jax.Array
+    owner: object
+
+
+def stack_pieces(occluders) -> PieceArrays:
+    """The pieces of every occluder as padded arrays."""
+    pieces, owner = [], []
+    for k, occluder in enumerate(occluders):
+        for piece in occluder_pieces(occluder):
+            pieces.append(piece)
+            owner.append(k)
+    m = max(p.vertices.shape[0] for p in pieces)
+    vertices, edges = [], []
+    for p in pieces:
+        count = p.vertices.shape[0]
+        pad = jnp.repeat(p.vertices[-1:], m - count, axis=0)
+        vertices.append(jnp.concatenate([p.vertices, pad], axis=0))
+        edges.append(np.arange(m) < count - 1)
+        edges[-1][m - 1] = True  # the closing edge, last vertex (or its copy) -> first
+    return PieceArrays(jnp.stack(vertices), jnp.stack([p.normal for p in pieces]),
+                       jnp.asarray([p.one_sided for p in pieces]), jnp.asarray(np.stack(edges)),
+                       np.asarray(owner))
+
+
+def _height(m, b, p):
+    """m . p + b for a plane (m (3, C), b (C,)) and points p (..., 3, C)."""
+    return m[0] * p[..., 0, :] + m[1] * p[..., 1, :] + m[2] * p[..., 2, :] + b
+
+
+def _clip_arrays(contour, m, b, slot):
+    """Clip a contour (starts, ends, present) to m . p + b >= 0; the chord goes to ``slot``."""
+    starts, ends, present = contour
+    h_a, h_b = _height(m, b, starts), _height(m, b, ends)
+    a_in, b_in = h_a >= 0, h_b >= 0
+    crosses = a_in != b_in
+    t = jnp.where(crosses, h_a / jnp.where(crosses, h_a - h_b, 1.0), 0.0)[:, None]
+    hit = starts + t * (ends - starts)
+    exits = present & a_in & ~b_in
+    enters = present & ~a_in & b_in
+    exit_point = jnp.sum(jnp.where(exits[:, None], hit, 0.0), axis=0)
+    entry_point = jnp.sum(jnp.where(enters[:, None], hit, 0.0), axis=0)
+    starts = jnp.where(a_in[:, None], starts, hit)
+    ends = jnp.where(b_in[:, None], ends, hit)
+    present = present & (a_in | b_in)
+    starts = jax.lax.dynamic_update_index_in_dim(starts, exit_point, slot, 0)
+    ends = jax.lax.dynamic_update_index_in_dim(ends, entry_point, slot, 0)
+    present = jax.lax.dynamic_update_index_in_dim(present, jnp.any(exits, axis=0), slot, 0)
+    return starts, ends, present
+
+
+def _clip_all(contour, planes_m, planes_b, first_slot):
+    """Clip by planes (Q, 3, C), (Q, C) in turn; chords into slots first_slot + q."""
+    def step(carry, plane):
+        q, m, b = plane
+        return _clip_arrays(carry, m, b, first_slot + q), None
+
+    count = planes_m.shape[0]
+    contour, _ = jax.lax.scan(step, contour, (jnp.arange(count), planes_m, planes_b))
+    return contour
+
+
+def _contour_value(contour, normal):
+    """Edge sum of an array contour (S slots), in its better conditioned form."""
+    starts, ends, present = contour
+    slots = range(starts.shape[0])
+    return poly.contour_sum(poly.Segments(tuple(starts[s] for s in slots), tuple(ends[s] for s in slots),
+                                          tuple(present[s] for s in slots)), normal)
+
+
+def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal, reach):
+    """Edge sum over the union of the blocked cones, as E / L [1], (C,).
+
+    Args:
+        light_center: (3,) [m]; offsets: (K, 3) light vertices about it.
+        pieces: the occluders' pieces (:func:`stack_pieces`).
+        points_t: chunk of points (3, C) [m].
+        normal: receiver normal (3,).
+        reach: (occluders, C) masks from :func:`reaches`.
+    """
+    dtype = points_t.dtype
+    light_normal = poly.polygon_normal(offsets)
+    light_radius = jnp.max(jnp.sqrt(jnp.sum(offsets * offsets, axis=-1)))
+    apex = light_center[:, None] - points_t
+    unit = jnp.maximum(_norm(apex), light_radius)
+    light = ((light_center + offsets)[:, :, None] - points_t[None]) / unit  # (K, 3, C)
+    k_count, m_count = offsets.shape[0], pieces.vertices.shape[1]
+    occluder_count = reach.shape[0]
+    slots = m_count + k_count + 2 + (occluder_count - 1) * (m_count + 1)
+    zeros = jnp.zeros(points_t.shape[1:], dtype)
+
+    # Cone of the light cut to the horizon: inside where -(l_k x l_k+1) . p >= 0, n . p >= 0.
+    cone_m = jnp.concatenate([-cross(jnp.moveaxis(light, 1, 0), jnp.moveaxis(jnp.roll(light, -1, 0), 1, 0)).swapaxes(0, 1),
+                              jnp.broadcast_to(normal[None, :, None], (1, 3) + zeros.shape).astype(dtype)])
+    cone_b = jnp.zeros((k_count + 1,) + zeros.shape, dtype)
+    plane_m_light = jnp.broadcast_to(light_normal[:, None], (3,) + zeros.shape).astype(dtype)
+    plane_b_light = -dot(light_normal, light[0])
+
+    def clip_piece(vertices, piece_normal, one_sided, edges):
+        rel = (vertices[:, :, None] - points_t[None]) / unit  # (M, 3, C)
+        facing = -dot(piece_normal, rel[0])
+        sign = jnp.sign(facing)
+        weight = jnp.where(one_sided, jnp.where(facing > 0, 1.0, 0.0), sign).astype(dtype)
+        nxt = jnp.roll(rel, -1, axis=0)
+        edge_m = cross(jnp.moveaxis(rel, 1, 0), jnp.moveaxis(nxt, 1, 0)).swapaxes(0, 1)  # (M, 3, C)
+        active = edges[:, None]
+        own_m = jnp.where(active[:, None], -sign * edge_m, 0.0)
+        own_b = jnp.where(active, 0.0, 1.0) + zeros
+        pad = jnp.zeros((slots - m_count, 3) + zeros.shape, dtype)
+        contour = (jnp.concatenate([rel, pad]), jnp.concatenate([nxt, pad]),
+                   jnp.concatenate([jnp.broadcast_to(active, (m_count,) + zeros.shape),
+                                    jnp.zeros((slots - m_count,) + zeros.shape, bool)]))
+        contour = _clip_arrays(contour, plane_m_light, plane_b_light, m_count)
+        exit_point, entry_point, cut = contour[0][m_count], contour[1][m_count], contour[2][m_count]
+        chord = cross(exit_point, entry_point)
+        chord_ok = cut & (dot(chord, chord) > CHORD_ANGLE_MIN**2 * dot(exit_point, exit_point)
+                          * dot(entry_point, entry_point))
+        own_m = jnp.concatenate([own_m, jnp.where(chord_ok, -sign * chord, 0.0)[None]])
+        own_b = jnp.concatenate([own_b, jnp.where(chord_ok, 0.0, 1.0)[None]])
+        contour = _clip_all(contour, cone_m, cone_b, m_count + 1)
+        return contour, weight, own_m, own_b
+
+    clipped = jax.vmap(clip_piece, out_axes=0)(pieces.vertices, pieces.normals, pieces.one_sided, pieces.edges)
+    contours, weights, own_m, own_b = clipped
+    first_free = m_count + k_count + 2
+
+    total = zeros
+    owner = pieces.owner
+    for size in range(1, occluder_count + 1):
+        for subset in itertools.combinations(range(occluder_count), size):
+            combos = np.array(list(itertools.product(*(np.flatnonzero(owner == i) for i in subset))))
+            seen = jnp.all(reach[np.array(subset)], axis=0)
+
+            def term(combo):
+                head = combo[0]
+                contour = jax.tree_util.tree_map(lambda a: a[head], contours)
+                weight = weights[head]
+                for depth, other in enumerate(combo[1:]):
+                    weight = weight * jnp.abs(weights[other])
+                    contour = _clip_all(contour, own_m[other], own_b[other], first_free + depth * (m_count + 1))
+                return -0.5 * weight * _contour_value(contour, normal)
+
+            def one(combo):
+                visible = jnp.any(seen & jnp.all(weights[combo] != 0, axis=0))
+                return jax.lax.cond(visible, term, lambda c: zeros, combo)
+
+            sign = 1.0 if size % 2 else -1.0
+            total = total + sign * jnp.sum(jax.lax.map(one, jnp.asarray(combos, jnp.int32)), axis=0)
+    return total
+
+
+def _chunked(need, kernel, chunk, dtype):
+    """kernel(rows) over the indices of the points where ``need``, gathered
+    into chunks of ``chunk`` rows; 0 elsewhere. (N,) -> (N,).
+
+    The needed points are compacted to the front (a prefix sum, no sort);
+    chunks past the last needed point are skipped by a conditional, and the
+    empty slots of the last chunk repeat a needed point.
+    """
+    n = need.shape[0]
+    chunk = max(1, min(chunk, n))
+    chunks = -(-n // chunk)
+    slots = chunks * chunk
+    position = jnp.cumsum(need.astype(jnp.int32)) - 1
+    count = position[-1] + 1
+    first = jnp.argmax(need).astype(jnp.int32)
+    order = jnp.full(slots, first, jnp.int32).at[jnp.where(need, position, slots)].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop")
+
+    def body(args):
+        index, rows = args
+        return jax.lax.cond(index * chunk < count, lambda: kernel(rows), lambda: jnp.zeros(chunk, dtype))
+
+    values = jax.lax.map(body, (jnp.arange(chunks, dtype=jnp.int32), order.reshape(chunks, chunk)))
+    valid = jnp.arange(slots) < count
+    target = jnp.where(valid, order, n)
+    return jnp.zeros(n, dtype).at[target].add(jnp.where(valid, values.reshape(slots), 0.0), mode="drop")
+
+
+def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occluders, chunk=CHUNK):
+    """Irradiance E [W/m^2] from a uniform convex polygon light with opaque occluders.
+
+    Args:
+        center: a point inside the light, e.g. its centroid [m], (3,).
+        offsets: vertices relative to ``center`` [m], (K, 3),
+            counter-clockwise about the emitting normal.
+        radiance: emitted radiance L [W/(m^2 sr)], scalar.
+        points: receiver points [m], (N, 3).
+        normal: receiver normal n [1], (3,).
+        occluders: sequence of QuadOccluder, PolygonOccluder, BoxOccluder.
+        chunk: points per chunk of the clipping kernel.
+
+    Returns:
+        E [W/m^2], (N,): exactly 0 where one occluder hides the whole light,
+        exactly the unoccluded value where no occluder can reach a point,
+        and never negative.
+    """
+    free = poly.polygon_irradiance(center, offsets, radiance, points, normal)
+    return subtract_shadows(free, center, offsets, offsets, radiance, points, normal, occluders, chunk)
+
+
+def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, normal, occluders, chunk=CHUNK):
+    """E = free - (irradiance of the blocked part of the polygon ``offsets``).
+
+    Args:
+        free: unoccluded irradiance [W/m^2] of the light, (N,).
+        center, offsets: the light polygon whose blocked part is subtracted.
+        cover_offsets: a polygon containing the light (its vertices are the
+            umbra test's rays); equal to ``offsets`` for a polygon light.
+        radiance, points, normal, occluders, chunk: as in
+            :func:`occluded_polygon_irradiance`.
+    """
+    if not occluders:
+        return free
+    light_normal = poly.polygon_normal(offsets)
+    light_radius = jnp.max(jnp.sqrt(jnp.sum(cover_offsets * cover_offsets, axis=-1)))
+    points_t = points.T
+    in_front = dot(center[:, None] - points_t, light_normal) < 0
+    cover_vertices = [center + cover_offsets[k] for k in range(cover_offsets.shape[0])]
+    reach = [reaches(occluder_bounds(o), center, light_radius, light_normal, points_t, normal)
+             for o in occluders]
+    umbra = jnp.zeros(points.shape[:1], bool)
+    for o in occluders:
+        umbra = umbra | covers(o, cover_vertices, points_t)
+    umbra = umbra & in_front
+    any_reach = reach[0]
+    for r in reach[1:]:
+        any_reach = any_reach | r
+    need = in_front & any_reach & ~umbra
+    pieces = stack_pieces(occluders)
+    reach = jnp.stack(reach)
+
+    def kernel(rows):
+        return _blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows])
+
+    blocked = _chunked(need, kernel, chunk, points.dtype)
+    return jnp.where(umbra, 0.0, jnp.maximum(free - radiance * blocked, 0.0))
+
+
+def point_light_visibility(position, points, occluders):
+    """1 where no occluder meets the segment from each point to the point
+    light, else 0; (N,). Exact hard shadows of a point light."""
+    points_t = points.T
+    targets = position[:, None] - points_t
+    blocked = jnp.zeros(points.shape[:1], bool)
+    for o in occluders:
+        blocked = blocked | segment_blocked(o, points_t, targets)
+    return jnp.where(blocked, 0.0, 1.0).astype(points.dtype)
+
+
+__all__ = ["occluded_polygon_irradiance", "subtract_shadows", "point_light_visibility", "occluder_pieces", "occluder_bounds",
+           "reaches", "covers", "segment_blocked", "CHUNK"]
