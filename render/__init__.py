@@ -5,7 +5,13 @@ E [W/m^2], intensity I [W/sr], albedo rho [1]. Every function jits, vmaps
 and differentiates; the float dtype follows the inputs.
 """
 
-from render.irradiance import irradiance, radiance, radiance_from_irradiance
+from render.irradiance import (
+    DISK_SHADOW_SIDES,
+    disk_shadow_error_bound,
+    irradiance,
+    radiance,
+    radiance_from_irradiance,
+)
 from render.montecarlo import irradiance_mc, irradiance_mc_with_error
 from render.raytrace import segment_visible, visible
 from render.scene import (
@@ -29,7 +35,7 @@ from render.scene import (
 )
 
 __all__ = [
-    "irradiance", "radiance", "radiance_from_irradiance", "Scene", "RectLight", "DiskLight", "PolygonLight", "PointLight",
+    "irradiance", "disk_shadow_error_bound", "DISK_SHADOW_SIDES", "radiance", "radiance_from_irradiance", "Scene", "RectLight", "DiskLight", "PolygonLight", "PointLight",
     "Receiver", "QuadOccluder", "PolygonOccluder", "BoxOccluder", "box_from_corners", "box_faces",
     "box_face_normals", "default_receiver", "receiver_points", "albedo_at",
     "rect_vertices", "rectangle_corners",

@@ -11,18 +11,24 @@ from render.shadow import occluded_polygon_irradiance, point_light_visibility, s
 from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, albedo_at, rectangle_corners
 
 
-def irradiance(scene: Scene, points) -> jnp.ndarray:
+# Default sides of the regular polygon that stands in for a disk light's shadow.
+DISK_SHADOW_SIDES = 32
+
+
+def irradiance(scene: Scene, points, disk_shadow_sides: int = DISK_SHADOW_SIDES) -> jnp.ndarray:
     """Irradiance E [W/m^2] on the receiver at world points, with exact shadows.
 
     Polygonal lights (rectangles, convex polygons) with opaque convex
     occluders are exact (see :mod:`render.shadow`); a point light's hard
     shadow is exact; a disk light's shadow is subtracted as that of the
-    equal-area regular polygon of ``DISK_SHADOW_SIDES`` sides, with the error
+    equal-area regular polygon of ``disk_shadow_sides`` sides, with the error
     bounded by :func:`disk_shadow_error_bound`.
 
     Args:
         scene: the scene; its receiver's normal orients every point.
         points: receiver points [m], shape (..., 3), in world coordinates.
+        disk_shadow_sides: sides of the polygon that stands in for a disk
+            light's shadow (static under jit).
 
     Returns:
         E [W/m^2], shape points.shape[:-1], in the dtype of the inputs.
@@ -41,7 +47,7 @@ def irradiance(scene: Scene, points) -> jnp.ndarray:
     elif isinstance(light, DiskLight):
         e = disk_irradiance(light.center, light.normal, light.radius, light.radiance, flat, normal)
         if occluders:
-            inner, outer = _disk_polygons(light, DISK_SHADOW_SIDES)
+            inner, outer = _disk_polygons(light, disk_shadow_sides)
             e = subtract_shadows(e, light.center, inner, outer, light.radiance, flat, normal, occluders)
     elif isinstance(light, PointLight):
         e = point_irradiance(light.position, light.intensity, flat, normal)
@@ -51,9 +57,6 @@ def irradiance(scene: Scene, points) -> jnp.ndarray:
         raise TypeError(f"unknown light type {type(light).__name__}")
     return e.reshape(points.shape[:-1])
 
-
-# Sides of the regular polygon that stands in for a disk light's shadow.
-DISK_SHADOW_SIDES = 64
 
 
 def _disk_polygons(light: DiskLight, sides: int):

@@ -296,6 +296,29 @@ def contour_sum(segments: Segments, normal):
     return jax.lax.cond(jnp.any(ill), with_split, lambda: plain)
 
 
+def contour_sum_stacked(segments: Segments, normal):
+    """:func:`contour_sum` of one stacked slot: fields (3, S, N), present (S, N),
+    summed over the S axis (one array expression instead of S unrolled ones)."""
+    (a,), (b,), (here,) = segments
+    plain_terms = jnp.where(here, edge_integral(a, b, normal), 0.0)
+    plain = jnp.sum(plain_terms, axis=0)
+    plain_scale = jnp.sum(jnp.abs(plain_terms), axis=0)
+    ill = plain_scale > CANCELLATION_LIMIT * jnp.abs(plain)
+
+    def with_split():
+        w, r = edge_split(a, b, normal)
+        r = jnp.where(here, r, 0.0)
+        w_sum = jnp.sum(jnp.where(here, w, 0.0), axis=0)
+        turns = jnp.round(w_sum / (2 * jnp.pi))
+        whole = jnp.abs(w_sum - 2 * jnp.pi * turns) < WINDING_TOLERANCE
+        split = 2 * jnp.pi * turns + jnp.sum(r, axis=0)
+        split_scale = 2 * jnp.pi * jnp.abs(turns) + jnp.sum(jnp.abs(r), axis=0)
+        better = whole & (split_scale * jnp.abs(plain) < plain_scale * jnp.abs(split))
+        return jnp.where(better, split, plain)
+
+    return jax.lax.cond(jnp.any(ill), with_split, lambda: plain)
+
+
 def _cubature(offsets, apex, normal, light_normal):
     """Integral of cos(theta_x) cos(theta_y) / r^2 over the clipped polygon [1].
 

@@ -136,6 +136,57 @@ def reaches(bounds: Bounds, light_center, light_radius, light_normal, points_t, 
     return overlap & in_front_of_light & above_horizon
 
 
+def occluder_corners(occluder):
+    """The occluder's vertices [m], (V, 3) (a box's 8 corners)."""
+    if isinstance(occluder, BoxOccluder):
+        signs = np.array(list(itertools.product((-0.5, 0.5), repeat=3)))  # (8, 3)
+        return occluder.center + (signs * occluder.size) @ occluder.axes
+    (piece,) = occluder_pieces(occluder)
+    return piece.vertices
+
+
+def reaches_projected(corners, light_center, offsets, light_normal, points_t):
+    """Whether the occluder's central projection from each point onto the
+    light's plane can overlap the light, (N,).
+
+    The projection of the occluder's part in front of the light lies in the
+    convex hull of its projected corners (a central projection keeps convex
+    hulls while every corner is on the point's side of the plane through it
+    parallel to the light); its bounding box is compared with the light's.
+    Conservative: True where a corner is not on that side, unless no corner
+    is in front of the light's plane or none is nearer to it than the point.
+    """
+    e1 = offsets[1] - offsets[0]
+    e1 = e1 / jnp.sqrt(jnp.sum(e1 * e1))
+    e2 = jnp.cross(light_normal, e1)
+    light_u, light_v = offsets @ e1, offsets @ e2
+    margin = 1e-6 * jnp.max(jnp.sqrt(jnp.sum(offsets * offsets, axis=-1)))
+    rel = points_t - light_center[:, None]  # x - c, (3, N)
+    s_x = dot(light_normal, rel)
+    valid = jnp.asarray(True)
+    some_in_front = some_nearer = jnp.asarray(False)
+    lo_u = lo_v = jnp.inf
+    hi_u = hi_v = -jnp.inf
+    for q in corners:
+        d = q[:, None] - points_t
+        s_q = dot(light_normal, q - light_center)
+        gap = s_x - s_q
+        ok = gap > 1e-9 * jnp.abs(s_x)
+        valid = valid & ok
+        some_in_front = some_in_front | (s_q >= 0)
+        some_nearer = some_nearer | ok
+        t = s_x / jnp.where(ok, gap, 1.0)
+        proj = rel + t * d
+        u, v = dot(e1, proj), dot(e2, proj)
+        lo_u, hi_u = jnp.minimum(lo_u, u), jnp.maximum(hi_u, u)
+        lo_v, hi_v = jnp.minimum(lo_v, v), jnp.maximum(hi_v, v)
+    overlap = ((lo_u <= jnp.max(light_u) + margin) & (hi_u >= jnp.min(light_u) - margin)
+               & (lo_v <= jnp.max(light_v) + margin) & (hi_v >= jnp.min(light_v) - margin))
+    # Wholly behind the light's plane, or wholly at or beyond the point's
+    # level: nothing of it lies between the point and the light.
+    return some_in_front & some_nearer & (~valid | overlap)
+
+
 def _segment_hits_polygon(piece: Piece, points_t, targets):
     """Whether the segment x -> target (target relative to x) meets the
     (closed) polygon at a parameter 0 < t <= 1; fields (3, N) -> (N,)."""
@@ -265,23 +316,36 @@ def _clip_arrays(contour, m, b, slot):
     return starts, ends, present
 
 
+# Up to this many planes are clipped in unrolled code (fast); more (a disk's
+# polygon) in a scan, so that the compiled program stays small.
+UNROLL_PLANES = 8
+
+
 def _clip_all(contour, planes_m, planes_b, first_slot):
     """Clip by planes (Q, 3, C), (Q, C) in turn; chords into slots first_slot + q."""
+    count = planes_m.shape[0]
+    if count <= UNROLL_PLANES:
+        for q in range(count):
+            contour = _clip_arrays(contour, planes_m[q], planes_b[q], first_slot + q)
+        return contour
+
     def step(carry, plane):
         q, m, b = plane
         return _clip_arrays(carry, m, b, first_slot + q), None
 
-    count = planes_m.shape[0]
     contour, _ = jax.lax.scan(step, contour, (jnp.arange(count), planes_m, planes_b))
     return contour
 
 
 def _contour_value(contour, normal):
-    """Edge sum of an array contour (S slots), in its better conditioned form."""
+    """Edge sum of an array contour (S slots), in its better conditioned form.
+
+    Summed as one array expression over the slots: faster here than slot by
+    slot, and the compiled program stays small.
+    """
     starts, ends, present = contour
-    slots = range(starts.shape[0])
-    return poly.contour_sum(poly.Segments(tuple(starts[s] for s in slots), tuple(ends[s] for s in slots),
-                                          tuple(present[s] for s in slots)), normal)
+    segments = poly.Segments((jnp.moveaxis(starts, 0, 1),), (jnp.moveaxis(ends, 0, 1),), (present,))
+    return poly.contour_sum_stacked(segments, normal)
 
 
 def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal, reach):
@@ -302,7 +366,7 @@ def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal
     light = ((light_center + offsets)[:, :, None] - points_t[None]) / unit  # (K, 3, C)
     k_count, m_count = offsets.shape[0], pieces.vertices.shape[1]
     occluder_count = reach.shape[0]
-    slots = m_count + k_count + 2 + (occluder_count - 1) * (m_count + 1)
+    slots = m_count + k_count + 2  # a single piece's contour; intersections append (M + 1) each
     zeros = jnp.zeros(points_t.shape[1:], dtype)
 
     # Cone of the light cut to the horizon: inside where -(l_k x l_k+1) . p >= 0, n . p >= 0.
@@ -336,32 +400,53 @@ def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal
         contour = _clip_all(contour, cone_m, cone_b, m_count + 1)
         return contour, weight, own_m, own_b
 
-    clipped = jax.vmap(clip_piece, out_axes=0)(pieces.vertices, pieces.normals, pieces.one_sided, pieces.edges)
-    contours, weights, own_m, own_b = clipped
     first_free = m_count + k_count + 2
-
-    total = zeros
     owner = pieces.owner
+
+    def clip_occluders(members):
+        """Clipped pieces of the given occluders, stacked, and each piece's
+        position in the stack by occluder."""
+        mine = np.concatenate([np.flatnonzero(owner == i) for i in members])
+        clipped = jax.vmap(clip_piece)(pieces.vertices[mine], pieces.normals[mine], pieces.one_sided[mine],
+                                       pieces.edges[mine])
+        local = {i: np.flatnonzero(owner[mine] == i) for i in members}
+        return clipped, local
+
+    def subset_value(subset):
+        """Sum over one piece per occluder of the subset of the edge sum of
+        the intersection of their blocked cones, as E / L."""
+        (contours, weights, own_m, own_b), local = clip_occluders(subset)
+        combos = np.array(list(itertools.product(*(local[i] for i in subset))), np.int32)
+        extra = (len(subset) - 1) * (m_count + 1)
+
+        def term(combo):
+            head = combo[0]
+            contour = tuple(a[head] for a in contours)
+            weight = weights[head]
+            if extra:
+                contour = tuple(jnp.concatenate([a, jnp.zeros((extra,) + a.shape[1:], a.dtype)]) for a in contour)
+            for depth in range(1, len(subset)):
+                other = combo[depth]
+                weight = weight * jnp.abs(weights[other])
+                contour = _clip_all(contour, own_m[other], own_b[other], first_free + (depth - 1) * (m_count + 1))
+            return -0.5 * weight * _contour_value(contour, normal)
+
+        if len(combos) == 1:
+            return term(jnp.asarray(combos[0]))
+
+        def one(combo):
+            return jax.lax.cond(jnp.any(jnp.all(weights[combo] != 0, axis=0)), term, lambda c: zeros, combo)
+
+        return jnp.sum(jax.lax.map(one, jnp.asarray(combos)), axis=0)
+
+    # Inclusion-exclusion over the occluders; a subset that no point of the
+    # chunk sees whole (some member out of reach) costs nothing.
+    total = zeros
     for size in range(1, occluder_count + 1):
         for subset in itertools.combinations(range(occluder_count), size):
-            combos = np.array(list(itertools.product(*(np.flatnonzero(owner == i) for i in subset))))
-            seen = jnp.all(reach[np.array(subset)], axis=0)
-
-            def term(combo):
-                head = combo[0]
-                contour = jax.tree_util.tree_map(lambda a: a[head], contours)
-                weight = weights[head]
-                for depth, other in enumerate(combo[1:]):
-                    weight = weight * jnp.abs(weights[other])
-                    contour = _clip_all(contour, own_m[other], own_b[other], first_free + depth * (m_count + 1))
-                return -0.5 * weight * _contour_value(contour, normal)
-
-            def one(combo):
-                visible = jnp.any(seen & jnp.all(weights[combo] != 0, axis=0))
-                return jax.lax.cond(visible, term, lambda c: zeros, combo)
-
+            seen = jnp.any(jnp.all(reach[np.array(subset)], axis=0))
             sign = 1.0 if size % 2 else -1.0
-            total = total + sign * jnp.sum(jax.lax.map(one, jnp.asarray(combos, jnp.int32)), axis=0)
+            total = total + sign * jax.lax.cond(seen, lambda subset=subset: subset_value(subset), lambda: zeros)
     return total
 
 
@@ -434,6 +519,7 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
     in_front = dot(center[:, None] - points_t, light_normal) < 0
     cover_vertices = [center + cover_offsets[k] for k in range(cover_offsets.shape[0])]
     reach = [reaches(occluder_bounds(o), center, light_radius, light_normal, points_t, normal)
+             & reaches_projected(occluder_corners(o), center, cover_offsets, light_normal, points_t)
              for o in occluders]
     umbra = jnp.zeros(points.shape[:1], bool)
     for o in occluders:

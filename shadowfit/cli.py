@@ -99,6 +99,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--dtype", choices=tuple(DTYPES), default="float64",
         help="floating precision of the scene, points and results (default: float64)",
     )
+    render_parser.add_argument(
+        "--method", choices=METHODS, default="analytic",
+        help="estimator: analytic (exact, noise-free soft shadows; default) or Monte Carlo with shadow "
+        "rays: mc-uniform (i.i.d. area samples), mc-stratified (jittered grid), mc-sobol (scrambled "
+        "Sobol), mc-solid-angle (spherical-rectangle sampling; rect lights only)",
+    )
+    render_parser.add_argument(
+        "--samples", type=_positive_int("--samples"), default=1024, metavar="N",
+        help="Monte Carlo samples per point (default 1024; ignored by analytic)",
+    )
+    render_parser.add_argument(
+        "--seed", type=_seed, default=0, metavar="S",
+        help="Monte Carlo seed (default 0); the same seed gives the same result",
+    )
     render_parser.set_defaults(handler=_render)
     return parser
 
@@ -137,7 +151,7 @@ def _render(args) -> int:
         if args.grid is not None:
             grid = _grid_argument(args.grid)
         points = grid.points(scene.receiver)
-    irradiance, radiance = _render_scene(scene, points)
+    irradiance, radiance = _render_scene(scene, points, args.method, args.samples, args.seed)
     arrays = {"points": np.asarray(points), "irradiance": irradiance, "radiance": radiance}
     if grid is not None:
         x, y = grid.coordinates(dtype)
@@ -221,15 +235,48 @@ def _load_points(path, receiver) -> np.ndarray:
     return points
 
 
-def _render_scene(scene, points) -> tuple[np.ndarray, np.ndarray]:
+METHODS = ("analytic", "mc-uniform", "mc-stratified", "mc-sobol", "mc-solid-angle")
+
+
+def _render_scene(scene, points, method="analytic", samples=1024, seed=0) -> tuple[np.ndarray, np.ndarray]:
     """Irradiance E [W/m^2] and radiance L_out [W/(m^2 sr)], E computed once, in one jitted call."""
+    if method == "analytic":
+        def estimate(scene, points):
+            return render.irradiance(scene, points)
+    else:
+        mc_method = method.removeprefix("mc-")
+        if mc_method == "solid-angle" and not isinstance(scene.light, render.RectLight):
+            raise _CliError(f"--method {method} needs a rect light, got a {type(scene.light).__name__}")
+        key = jax.random.key(seed)
+
+        def estimate(scene, points):
+            return render.irradiance_mc(scene, points, mc_method, samples, key)
 
     def both(scene, points):
-        irradiance = render.irradiance(scene, points)
+        irradiance = estimate(scene, points)
         return irradiance, render.radiance_from_irradiance(scene, points, irradiance)
 
-    try:
-        irradiance, radiance = jax.jit(both)(scene, points)
-    except NotImplementedError as error:
-        raise _CliError(f"cannot render this scene: {error or 'not implemented'}") from None
+    irradiance, radiance = jax.jit(both)(scene, points)
     return np.asarray(irradiance), np.asarray(radiance)
+
+
+def _positive_int(name):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {text!r}") from None
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {text!r}")
+        return value
+    return parse
+
+
+def _seed(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seed must be an integer in [0, 2^32), got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"--seed must be an integer in [0, 2^32), got {text!r}")
+    return value

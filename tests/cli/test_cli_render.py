@@ -1,16 +1,20 @@
 """``shadowfit render``: outputs, grid convention, errors (shadowfit.cli)."""
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import render
 import shadowfit.cli
 from shadowfit.cli import main
+from shadowfit.scene_file import load_scene
 
 REPO = Path(__file__).resolve().parents[2]
 INTENSITY = 12.5  # W/sr
@@ -169,8 +173,12 @@ ERRORS = {
     "missing scene file": (lambda d: [d / "nope.json"], "scene file not found"),
     "malformed JSON": (lambda d: [_write_text(d / "scene.json", "{\n oops")],
                        "invalid JSON at line 2, column 2"),
-    "occluders not implemented": (lambda d: [_write_scene(d, _point_scene(occluders=[
-        {"type": "box", "min": [-0.1, -0.1, 0.3], "max": [0.1, 0.1, 0.4]}]))], "cannot render this scene"),
+    "solid angle needs a rect": (lambda d: [SCENE, "--method", "mc-solid-angle"],
+                                 "--method mc-solid-angle needs a rect light, got a PointLight"),
+    "unknown method": (lambda d: [SCENE, "--method", "magic"], "invalid choice: 'magic'"),
+    "samples not positive": (lambda d: [SCENE, "--method", "mc-uniform", "--samples", "0"],
+                             "--samples must be a positive integer, got '0'"),
+    "seed not an integer": (lambda d: [SCENE, "--seed", "x"], "--seed must be an integer in [0, 2^32), got 'x'"),
     "output directory missing": (lambda d: [SCENE, "-o", d / "missing" / "out.npz"],
                                  "output directory " + os.sep + "missing does not exist"),
     "output is a directory": (lambda d: [SCENE, "-o", d], "is a directory"),
@@ -234,3 +242,43 @@ def test_failure_while_writing_the_png_leaves_no_file(tmp_path, capsys, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz", "scene.json"]
     assert (tmp_path / "out.npz").read_bytes() == b"old"
 
+
+
+# --- occluders and estimators ---------------------------------------------------------
+
+SHADOW_SCENE = {
+    "light": {"shape": "rect", "center": [0, 0, 1], "normal": [0, 0, -1], "u_axis": [1, 0, 0],
+              "size": [0.5, 0.5], "radiance": 100},
+    "receiver": {"albedo": 0.8},
+    "occluders": [{"type": "quad", "center": [0, 0, 0.5], "normal": [0, 0, 1], "u_axis": [1, 0, 0],
+                   "size": [0.3, 0.3]}],
+    "grid": {"x_range": [-0.6, 0.6], "y_range": [-0.6, 0.6], "n": [6, 6]},
+}
+
+
+def test_analytic_render_of_an_occluded_scene_matches_the_library(tmp_path, capsys):
+    scene_path = _write_scene(tmp_path, SHADOW_SCENE)
+    status, _, err = _run(capsys, "render", scene_path, "-o", tmp_path / "out.npz")
+    assert status == 0, err
+    with np.load(tmp_path / "out.npz") as out:
+        scene, grid = load_scene(scene_path)
+        expected = render.irradiance(scene, jnp.asarray(out["points"]))
+        np.testing.assert_allclose(out["irradiance"], np.asarray(expected), rtol=1e-14)
+        free = render.irradiance(dataclasses.replace(scene, occluders=()), jnp.asarray(out["points"]))
+        assert np.any(out["irradiance"] < 0.9 * np.asarray(free))  # the shadow is there
+
+
+def test_monte_carlo_methods_are_seeded_and_agree_with_analytic(tmp_path, capsys):
+    scene_path = _write_scene(tmp_path, SHADOW_SCENE)
+    _run(capsys, "render", scene_path, "-o", tmp_path / "exact.npz")
+    outputs = {}
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        status, _, err = _run(capsys, "render", scene_path, "-o", tmp_path / f"{name}.npz",
+                              "--method", "mc-stratified", "--samples", "4096", "--seed", str(seed))
+        assert status == 0, err
+        with np.load(tmp_path / f"{name}.npz") as out:
+            outputs[name] = out["irradiance"]
+    np.testing.assert_array_equal(outputs["a"], outputs["b"])
+    assert np.any(outputs["a"] != outputs["c"])
+    with np.load(tmp_path / "exact.npz") as out:
+        np.testing.assert_allclose(outputs["a"], out["irradiance"], atol=0.02 * out["irradiance"].max())
