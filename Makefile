@@ -18,17 +18,20 @@ demo: $(STAMP)
 	mkdir -p out/demo
 	$(VENV)/bin/shadowfit render --default -o out/demo/render.npz --png out/demo/radiance.png
 
-## test: the whole test suite
+## test: the whole test suite, in two processes (most of its time is XLA
+## compilation, one thread each); a file stays in one process so that its
+## tests share their compiled functions
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 ## test-fast: the suite without tests marked slow
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
-## bench: throughput benchmark of the analytic renderer (table + JSON in bench/results/)
+## bench: benchmarks (tables + JSON/PNG in bench/results/): analytic throughput, speed against error
 bench: $(STAMP)
 	$(PY) bench/irradiance_throughput.py
+	$(PY) bench/speed_vs_error.py
 
 clean:
 	rm -rf $(VENV) out bench/results .pytest_cache

@@ -478,7 +478,7 @@ def _chunked(need, kernel, chunk, dtype):
     return jnp.zeros(n, dtype).at[target].add(jnp.where(valid, values.reshape(slots), 0.0), mode="drop")
 
 
-def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occluders, chunk=CHUNK):
+def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occluders, chunk=CHUNK, cull=True):
     """Irradiance E [W/m^2] from a uniform convex polygon light with opaque occluders.
 
     Args:
@@ -490,6 +490,7 @@ def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occlu
         normal: receiver normal n [1], (3,).
         occluders: sequence of QuadOccluder, PolygonOccluder, BoxOccluder.
         chunk: points per chunk of the clipping kernel.
+        cull: see :func:`subtract_shadows`.
 
     Returns:
         E [W/m^2], (N,): exactly 0 where one occluder hides the whole light,
@@ -497,10 +498,11 @@ def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occlu
         and never negative.
     """
     free = poly.polygon_irradiance(center, offsets, radiance, points, normal)
-    return subtract_shadows(free, center, offsets, offsets, radiance, points, normal, occluders, chunk)
+    return subtract_shadows(free, center, offsets, offsets, radiance, points, normal, occluders, chunk, cull)
 
 
-def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, normal, occluders, chunk=CHUNK):
+def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, normal, occluders, chunk=CHUNK,
+                     cull=True):
     """E = free - (irradiance of the blocked part of the polygon ``offsets``).
 
     Args:
@@ -510,6 +512,10 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
             umbra test's rays); equal to ``offsets`` for a polygon light.
         radiance, points, normal, occluders, chunk: as in
             :func:`occluded_polygon_irradiance`.
+        cull: skip the points and occluders that need no clipping (the
+            default); False sends every point in front of the light through
+            the clipping kernel with every occluder (for benchmarks: the
+            result is the same up to rounding, and exactly 0 in umbra).
     """
     if not occluders:
         return free
@@ -529,6 +535,9 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
     for r in reach[1:]:
         any_reach = any_reach | r
     need = in_front & any_reach & ~umbra
+    if not cull:
+        reach = [in_front for _ in occluders]
+        need = in_front & ~umbra
     pieces = stack_pieces(occluders)
     reach = jnp.stack(reach)
 
