@@ -10,7 +10,7 @@ warm), next to the unoccluded closed form and to the same scene with extra
 occluders that cannot shadow any point (the saving of modelling only what
 the scene needs). Prints the tables, the time each estimator needs to reach
 relative RMS errors of 1e-2, 1e-3 and 1e-4 (interpolated in log-log;
-marked '~' where extrapolated along the last three points' slope), writes
+marked '~' where extrapolated along the last four points' slope), writes
 JSON and a log-log PNG (error against time per point).
 
     python bench/speed_vs_error.py [--scenes rotated overlapping] [--repeats 3]
@@ -147,7 +147,7 @@ def time_to_reach(rows, target):
         if (e[k] - goal) * (e[k + 1] - goal) <= 0 and e[k] != e[k + 1]:
             w = (goal - e[k]) / (e[k + 1] - e[k])
             return float(np.exp(t[k] + w * (t[k + 1] - t[k]))), False
-    slope = np.polyfit(e[-3:], t[-3:], 1)[0] if len(rows) >= 3 else -2.0
+    slope = np.polyfit(e[-4:], t[-4:], 1)[0] if len(rows) >= 4 else -2.0
     anchor = -1 if goal < e[-1] else 0
     return float(np.exp(t[anchor] + slope * (goal - e[anchor]))), True
 
