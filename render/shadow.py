@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from render import polygon as poly
+from render import raytrace
 from render._soa import cross, dot
 from render.scene import BoxOccluder, PolygonOccluder, QuadOccluder, box_face_normals, box_faces, quad_vertices
 
@@ -106,12 +107,6 @@ def occluder_bounds(occluder) -> Bounds:
 # --- per-point classification (every point, cheap) --------------------------------
 
 
-def _norm(v):
-    sq = dot(v, v)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
-
-
 def _half_angle(radius, distance):
     """Half-angle [rad] of the cone from a point over a sphere; pi where inside."""
     inside = distance <= radius
@@ -128,8 +123,8 @@ def reaches(bounds: Bounds, light_center, light_radius, light_normal, points_t, 
     """
     to_light = light_center[:, None] - points_t
     to_occluder = bounds.center[:, None] - points_t
-    d_light, d_occluder = _norm(to_light), _norm(to_occluder)
-    between = poly.safe_arctan2(_norm(cross(to_light, to_occluder)), dot(to_light, to_occluder))
+    d_light, d_occluder = poly._norm(to_light), poly._norm(to_occluder)
+    between = poly.safe_arctan2(poly._norm(cross(to_light, to_occluder)), dot(to_light, to_occluder))
     overlap = between <= _half_angle(light_radius, d_light) + _half_angle(bounds.radius, d_occluder) + REACH_MARGIN
     in_front_of_light = dot(light_normal, bounds.center - light_center) > -bounds.radius
     above_horizon = dot(normal, to_occluder) > -bounds.radius
@@ -187,50 +182,12 @@ def reaches_projected(corners, light_center, offsets, light_normal, points_t):
     return some_in_front & some_nearer & (~valid | overlap)
 
 
-def _segment_hits_polygon(piece: Piece, points_t, targets):
-    """Whether the segment x -> target (target relative to x) meets the
-    (closed) polygon at a parameter 0 < t <= 1; fields (3, N) -> (N,)."""
-    n = piece.normal
-    depth = dot(n, piece.vertices[0][:, None] - points_t)  # n . (q0 - x)
-    slope = dot(n, targets)
-    ok = slope != 0
-    t = depth / jnp.where(ok, slope, 1.0)
-    ok = ok & (t > 0) & (t <= 1)
-    hit = points_t + t * targets
-    m = piece.vertices.shape[0]
-    for j in range(m):
-        q, q_next = piece.vertices[j], piece.vertices[(j + 1) % m]
-        inward = jnp.cross(n, q_next - q)
-        ok = ok & (dot(inward, hit - q[:, None]) >= 0)
-    return ok
-
-
-def _segment_hits_box(box: BoxOccluder, points_t, targets):
-    """Whether the segment x -> target meets the closed box (slab method), (N,)."""
-    t_near = jnp.full(points_t.shape[1:], -jnp.inf, points_t.dtype)
-    t_far = jnp.full(points_t.shape[1:], jnp.inf, points_t.dtype)
-    rel = points_t - box.center[:, None]
-    for k in range(3):
-        origin = dot(box.axes[k], rel)
-        direction = dot(box.axes[k], targets)
-        half = 0.5 * box.size[k]
-        moving = direction != 0
-        inv = 1.0 / jnp.where(moving, direction, 1.0)
-        t1, t2 = (-half - origin) * inv, (half - origin) * inv
-        inside_slab = jnp.abs(origin) <= half
-        t_near = jnp.where(moving, jnp.maximum(t_near, jnp.minimum(t1, t2)),
-                           jnp.where(inside_slab, t_near, jnp.inf))
-        t_far = jnp.where(moving, jnp.minimum(t_far, jnp.maximum(t1, t2)),
-                          jnp.where(inside_slab, t_far, -jnp.inf))
-    return (t_near <= t_far) & (t_far >= 0) & (t_near <= 1)
-
-
 def segment_blocked(occluder, points_t, targets):
-    """Whether the occluder meets the segment from each point x to x + target, (N,)."""
-    if isinstance(occluder, BoxOccluder):
-        return _segment_hits_box(occluder, points_t, targets)
-    (piece,) = occluder_pieces(occluder)
-    return _segment_hits_polygon(piece, points_t, targets)
+    """Whether the occluder meets the segment from each point x to x + target,
+    (N,); the shadow-ray test of :mod:`render.raytrace`, with no end margin."""
+    origin = tuple(points_t)
+    end = tuple(points_t + targets)
+    return raytrace.segment_hits(occluder, origin, end, 0.0)
 
 
 def covers(occluder, light_vertices, points_t):
@@ -362,7 +319,7 @@ def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal
     light_normal = poly.polygon_normal(offsets)
     light_radius = jnp.max(jnp.sqrt(jnp.sum(offsets * offsets, axis=-1)))
     apex = light_center[:, None] - points_t
-    unit = jnp.maximum(_norm(apex), light_radius)
+    unit = jnp.maximum(poly._norm(apex), light_radius)
     light = ((light_center + offsets)[:, :, None] - points_t[None]) / unit  # (K, 3, C)
     k_count, m_count = offsets.shape[0], pieces.vertices.shape[1]
     occluder_count = reach.shape[0]

@@ -226,14 +226,19 @@ def grid_from_dict(data, path="grid") -> Grid:
 
 def _light(data, path, dtype):
     shapes = {"rect": _rect_light, "disk": _disk_light, "polygon": _polygon_light, "point": _point_light}
+    return _by_kind(data, path, "shape", shapes, dtype)
+
+
+def _by_kind(data, path, key, parsers, dtype):
+    """Parse an object with the parser its ``key`` ("shape", "type") names."""
     if not isinstance(data, dict):
         raise SceneError(f"{path} must be a JSON object, got {fields.show(data)}")
-    if "shape" not in data:
-        raise SceneError(f"{path}.shape is required; one of {', '.join(shapes)}")
-    shape = data["shape"]
-    if not isinstance(shape, str) or shape not in shapes:
-        raise SceneError(f"{path}.shape must be one of {', '.join(shapes)}, got {fields.show(shape)}")
-    return shapes[shape](data, path, dtype)
+    if key not in data:
+        raise SceneError(f"{path}.{key} is required; one of {', '.join(parsers)}")
+    kind = data[key]
+    if not isinstance(kind, str) or kind not in parsers:
+        raise SceneError(f"{path}.{key} must be one of {', '.join(parsers)}, got {fields.show(kind)}")
+    return parsers[kind](data, path, dtype)
 
 
 def _rect_light(data, path, dtype):
@@ -300,14 +305,7 @@ def _patch(data, path):
 
 def _occluder(data, path, dtype):
     kinds = {"quad": _quad_occluder, "polygon": _polygon_occluder, "box": _box_occluder}
-    if not isinstance(data, dict):
-        raise SceneError(f"{path} must be a JSON object, got {fields.show(data)}")
-    if "type" not in data:
-        raise SceneError(f"{path}.type is required; one of {', '.join(kinds)}")
-    kind = data["type"]
-    if not isinstance(kind, str) or kind not in kinds:
-        raise SceneError(f"{path}.type must be one of {', '.join(kinds)}, got {fields.show(kind)}")
-    return kinds[kind](data, path, dtype)
+    return _by_kind(data, path, "type", kinds, dtype)
 
 
 def _quad_occluder(data, path, dtype):
