@@ -13,10 +13,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-## demo: render the embedded default scene to out/demo/ (arrays and a PNG)
+## demo: render the embedded default scene to out/demo/ (arrays and a PNG) and
+## write the default synthetic capture (DNG frames, capture.json, truth.json)
 demo: $(STAMP)
 	mkdir -p out/demo
 	$(VENV)/bin/shadowfit render --default -o out/demo/render.npz --png out/demo/radiance.png
+	$(VENV)/bin/shadowfit synth --default -o out/demo/capture --force
 
 ## test: the whole test suite, in two processes (most of its time is XLA
 ## compilation, one thread each); a file stays in one process so that its

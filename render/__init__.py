@@ -3,8 +3,15 @@
 Units are SI throughout: lengths [m], radiance L [W/(m^2 sr)], irradiance
 E [W/m^2], intensity I [W/sr], albedo rho [1]. Every function jits, vmaps
 and differentiates; the float dtype follows the inputs.
+
+The measurement model, shared by :mod:`data_synth` and :mod:`fit`:
+:mod:`render.camera` (pinhole camera, homographies, cos^4 falloff),
+:mod:`render.sensor` (shot and read noise, quantisation, clipping),
+:mod:`render.bayer` (colour-filter arrays) and :mod:`render.measurement`
+(what each raw pixel records of a scene).
 """
 
+from render.camera import PinholeCamera, look_at
 from render.irradiance import (
     DISK_SHADOW_SIDES,
     disk_shadow_error_bound,
@@ -13,7 +20,9 @@ from render.irradiance import (
     radiance_from_irradiance,
 )
 from render.montecarlo import irradiance_mc, irradiance_mc_with_error
+from render.measurement import pixel_radiance
 from render.raytrace import segment_visible, visible
+from render.sensor import Sensor
 from render.scene import (
     BoxOccluder,
     PolygonOccluder,
@@ -40,4 +49,5 @@ __all__ = [
     "box_face_normals", "default_receiver", "receiver_points", "albedo_at",
     "rect_vertices", "rectangle_corners",
     "irradiance_mc", "irradiance_mc_with_error", "visible", "segment_visible",
+    "PinholeCamera", "look_at", "Sensor", "pixel_radiance",
 ]

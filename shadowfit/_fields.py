@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
+from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +20,43 @@ POLYGON_TOLERANCE = 1e-9  # [1], relative to the polygon's size (planarity, repe
 
 class SceneError(ValueError):
     """A scene file or scene dictionary is malformed; the message is one line."""
+
+
+def read_json(path, what: str, error=SceneError):
+    """Parse a JSON file, refusing repeated keys.
+
+    Args:
+        path: the file.
+        what: what the file holds, for messages ("scene", "plan").
+        error: the exception type to raise (a SceneError subclass).
+
+    Raises:
+        error: the file is missing or unreadable, or not valid JSON (with
+            line and column); messages name the file.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise error(f"{what} file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as problem:
+        raise error(f"cannot read {what} file {path}: {problem}") from None
+    try:
+        return json.loads(text, object_pairs_hook=_unique_keys)
+    except json.JSONDecodeError as problem:
+        raise error(f"{path}: invalid JSON at line {problem.lineno}, column {problem.colno}: {problem.msg}") from None
+    except SceneError as problem:
+        raise error(f"{path}: {problem}") from None
+
+
+def _unique_keys(pairs):
+    """JSON object hook that refuses repeated keys (json would keep the last silently)."""
+    data = {}
+    for key, value in pairs:
+        if key in data:
+            raise SceneError(f"duplicate key {show(key)} in a JSON object")
+        data[key] = value
+    return data
 
 
 # --- polygon geometry ------------------------------------------------------------

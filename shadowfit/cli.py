@@ -1,4 +1,4 @@
-"""Command-line interface: ``shadowfit render``.
+"""Command-line interface: ``shadowfit render`` and ``shadowfit synth``.
 
 The CLI parses arguments, loads the scene, calls the renderer and writes the
 results; it holds no physics. Every user error becomes one line
@@ -114,7 +114,57 @@ def build_parser() -> argparse.ArgumentParser:
         help="Monte Carlo seed (default 0); the same seed gives the same result",
     )
     render_parser.set_defaults(handler=_render)
+    _add_synth(commands)
     return parser
+
+
+SYNTH_DESCRIPTION = """\
+Photograph a scene with a synthetic camera: render the receiver through a
+pinhole camera and a raw sensor model (shot and read noise, quantisation,
+clipping, RGGB-type Bayer mosaic, hot pixels), and write a capture directory:
+
+  DIR/frames/frame_NNN.dng   one uncompressed 16-bit Bayer DNG per frame
+                             (readable by LibRaw/rawpy, dcraw, Adobe tools)
+  DIR/capture.json           what the experimenter knows: camera, sensor,
+                             exposures, series poses, fiducials, the scene
+                             with its unknown fields set to null
+  DIR/truth.json             every true parameter (for comparisons only)
+  DIR/flat_field.npy         the flat-field map, if the plan has one
+
+The directory is written atomically (a temporary sibling renamed into
+place): on any error nothing is left behind. The same inputs and seed give
+byte-identical files.
+"""
+
+SYNTH_EPILOG = """\
+Plan and capture formats: docs/capture.md; scene format: docs/scene.md.
+Exit status: 0 on success, 2 on bad input (one line on stderr, nothing written).
+"""
+
+
+def _add_synth(commands) -> None:
+    synth = commands.add_parser(
+        "synth", help="write a synthetic DNG capture directory of a scene",
+        description=SYNTH_DESCRIPTION, epilog=SYNTH_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    synth.add_argument("scene", nargs="?", metavar="SCENE.json",
+                       help="scene JSON file; omit it and give --default for the embedded default capture scene")
+    synth.add_argument("--plan", metavar="PLAN.json",
+                       help="capture plan JSON (camera, sensor, exposures [s], series, fiducials); "
+                       "required with SCENE.json, the embedded default plan with --default")
+    synth.add_argument("--default", action="store_true",
+                       help="use the embedded default capture scene (0.5 m x 0.5 m light of 100 W/(m^2 sr) "
+                       "1 m above the receiver, a black 0.25 m plate 0.25 m above it) and, unless --plan is "
+                       "given, the default plan (1024 x 768 px RGGB 14-bit camera; 19 frames: a 4-exposure "
+                       "bracket, light-distance, light-tilt and receiver-tilt series)")
+    synth.add_argument("-o", "--output", required=True, metavar="DIR",
+                       help="capture directory to create (must not exist unless --force)")
+    synth.add_argument("--seed", type=_seed, default=0, metavar="S",
+                       help="noise seed, an integer in [0, 2^32) (default 0)")
+    synth.add_argument("--force", action="store_true", help="replace DIR if it exists")
+    synth.add_argument("--tiff", action="store_true",
+                       help="also write a linear 16-bit TIFF copy of every frame (as the plan's write_tiff)")
+    synth.set_defaults(handler=_synth)
 
 
 def main(argv=None) -> int:
@@ -164,6 +214,38 @@ def _render(args) -> int:
     shape = " x ".join(str(n) for n in irradiance.shape) or "1"
     print(f"{PROG}: wrote {written} ({shape} points); irradiance E min {irradiance.min():.6g} W/m^2, "
           f"max {irradiance.max():.6g} W/m^2")
+    return 0
+
+
+def _synth(args) -> int:
+    """The ``synth`` subcommand."""
+    import dataclasses
+
+    from data_synth.capture import prepare, write_capture
+    from data_synth.plan import DEFAULT_CAPTURE_SCENE_PATH, load_default_plan, load_plan
+    from shadowfit.progress import ProgressBar
+
+    if args.default and args.scene is not None:
+        raise _CliError("give either SCENE.json or --default, not both")
+    if not args.default and args.scene is None:
+        raise _CliError("a scene is required: give SCENE.json or --default")
+    if args.plan is None and not args.default:
+        raise _CliError("--plan PLAN.json is required with SCENE.json")
+    output = Path(args.output)
+    if output.exists() and not args.force:
+        raise _CliError(f"-o/--output {output} exists (give --force to replace it)")
+    scene, _ = load_scene(DEFAULT_CAPTURE_SCENE_PATH if args.default else args.scene, jnp.float64)
+    plan, plan_data = load_default_plan() if args.plan is None else load_plan(args.plan)
+    if args.tiff:
+        plan = dataclasses.replace(plan, write_tiff=True)
+    setup = prepare(scene, plan)
+    nx, ny = setup.camera.resolution
+    print(f"{PROG}: synth: {len(setup.frames)} frames of {nx} x {ny} px in {len(setup.poses)} poses, seed {args.seed}",
+          file=sys.stderr)
+    write_capture(output, setup, args.seed, plan_data, force=args.force, progress=ProgressBar(f"{PROG}: synth"))
+    sensor = plan.sensor
+    print(f"{PROG}: wrote {output}: {len(setup.frames)} DNG frames ({nx} x {ny} px, {sensor.cfa_pattern}, "
+          f"{sensor.bit_depth}-bit), capture.json, truth.json")
     return 0
 
 

@@ -12,7 +12,6 @@ albedo rho is dimensionless. The format is documented in ``docs/scene.md``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import numbers
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from shadowfit import _fields as fields
 from shadowfit._fields import POLYGON_TOLERANCE, UNIT_TOLERANCE, SceneError
 
 __all__ = ["Grid", "SceneError", "grid_from_dict", "load_default_scene", "load_scene", "scene_from_dict",
+           "scene_to_dict",
            "FORMAT_VERSION", "POLYGON_TOLERANCE", "UNIT_TOLERANCE"]
 
 FORMAT_VERSION = 1
@@ -109,32 +109,11 @@ def load_scene(path, dtype=jnp.float64) -> tuple[Scene, Grid]:
             message gives line and column) or not a valid scene. Messages
             start with the file name.
     """
-    path = Path(path)
+    data = fields.read_json(path, "scene")
     try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise SceneError(f"scene file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise SceneError(f"cannot read scene file {path}: {error}") from None
-    try:
-        data = json.loads(text, object_pairs_hook=_unique_keys)
         return scene_from_dict(data, dtype)
-    except json.JSONDecodeError as error:
-        raise SceneError(
-            f"{path}: invalid JSON at line {error.lineno}, column {error.colno}: {error.msg}"
-        ) from None
     except SceneError as error:
         raise SceneError(f"{path}: {error}") from None
-
-
-def _unique_keys(pairs):
-    """JSON object hook that refuses repeated keys (json would keep the last silently)."""
-    data = {}
-    for key, value in pairs:
-        if key in data:
-            raise SceneError(f"duplicate key {fields.show(key)} in a JSON object")
-        data[key] = value
-    return data
 
 
 def load_default_scene(dtype=jnp.float64) -> tuple[Scene, Grid]:
@@ -389,3 +368,67 @@ def _checked_dtype(dtype):
     if jax.dtypes.canonicalize_dtype(dtype) != dtype:
         raise ValueError(f"dtype {dtype} needs jax_enable_x64 = True; enable it or pass dtype=jnp.float32")
     return dtype
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    """The scene-file dictionary of a scene: the inverse of :func:`scene_from_dict`.
+
+    Boxes are written in the oriented form (center, normal = third axis,
+    u_axis = first axis, size); values are plain Python floats (float64
+    precision), so ``scene_from_dict(scene_to_dict(s))`` rebuilds ``s``. No
+    grid is written.
+
+    Args:
+        scene: a scene with concrete (non-traced) arrays.
+
+    Returns:
+        dict with keys format_version, light, receiver, occluders.
+    """
+    return {
+        "format_version": FORMAT_VERSION,
+        "light": _light_to_dict(scene.light),
+        "receiver": _receiver_to_dict(scene.receiver),
+        "occluders": [_occluder_to_dict(o) for o in scene.occluders],
+    }
+
+
+def _plain(value):
+    """A concrete array as nested Python floats (a 0-d array as one float)."""
+    return np.asarray(value, dtype=np.float64).tolist()
+
+
+def _light_to_dict(light) -> dict:
+    if isinstance(light, RectLight):
+        return {"shape": "rect", "center": _plain(light.center), "normal": _plain(light.normal),
+                "u_axis": _plain(light.u_axis), "size": _plain(light.size), "radiance": _plain(light.radiance)}
+    if isinstance(light, DiskLight):
+        return {"shape": "disk", "center": _plain(light.center), "normal": _plain(light.normal),
+                "radius": _plain(light.radius), "radiance": _plain(light.radiance)}
+    if isinstance(light, PolygonLight):
+        return {"shape": "polygon", "vertices": _plain(light.vertices), "radiance": _plain(light.radiance)}
+    if isinstance(light, PointLight):
+        return {"shape": "point", "position": _plain(light.position), "intensity": _plain(light.intensity)}
+    raise TypeError(f"unknown light type {type(light).__name__}")
+
+
+def _receiver_to_dict(receiver: Receiver) -> dict:
+    patches = [
+        {"center": c, "size": s, "albedo": a}
+        for c, s, a in zip(_plain(receiver.patch_centers), _plain(receiver.patch_sizes),
+                           _plain(receiver.patch_albedos))
+    ]
+    return {"origin": _plain(receiver.origin), "normal": _plain(receiver.normal),
+            "u_axis": _plain(receiver.u_axis), "albedo": _plain(receiver.albedo), "patches": patches}
+
+
+def _occluder_to_dict(occluder) -> dict:
+    if isinstance(occluder, QuadOccluder):
+        return {"type": "quad", "center": _plain(occluder.center), "normal": _plain(occluder.normal),
+                "u_axis": _plain(occluder.u_axis), "size": _plain(occluder.size)}
+    if isinstance(occluder, PolygonOccluder):
+        return {"type": "polygon", "vertices": _plain(occluder.vertices)}
+    if isinstance(occluder, BoxOccluder):
+        axes = _plain(occluder.axes)
+        return {"type": "box", "center": _plain(occluder.center), "normal": axes[2], "u_axis": axes[0],
+                "size": _plain(occluder.size)}
+    raise TypeError(f"unknown occluder type {type(occluder).__name__}")

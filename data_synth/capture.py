@@ -1,0 +1,444 @@
+"""Synthetic capture directories: DNG frames, ``capture.json`` and ``truth.json``.
+
+:func:`prepare` checks a scene against a plan (the camera sees the receiver,
+the fiducials lie in the frame, the light does not block the view) and
+builds the camera, the sensor and the poses; :func:`write_capture` renders
+each pose once, draws every frame of it through the sensor model with its
+own key, and writes the directory atomically: everything goes to a
+temporary sibling directory that is renamed into place only when complete.
+
+The same scene, plan and seed give byte-identical files. The directory
+layout and both JSON formats are documented in ``docs/capture.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from data_synth import spectral
+from data_synth.dng import DngMetadata, write_dng
+from data_synth.plan import CapturePlan, PlanError
+from data_synth.series import Pose, capture_poses
+from data_synth.tiff import write_linear_tiff
+from render import raytrace
+from render.bayer import cfa_channels
+from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiver, project
+from render.measurement import pixel_radiance, radial_flat_field, relative_illumination
+from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, receiver_points, rect_vertices
+from render.sensor import Sensor, mean_electrons, simulate_raw
+from shadowfit.scene_file import scene_to_dict
+
+FORMAT_VERSION = 1
+CAPTURE_FILE = "capture.json"
+TRUTH_FILE = "truth.json"
+FLAT_FIELD_FILE = "flat_field.npy"
+FRAMES_DIR = "frames"
+HOT_PIXEL_STREAM = 1  # seed-sequence word of the hot-pixel draw (frames use jax keys)
+HOT_PIXEL_OFFSET = (0.1, 0.5)  # fraction [1] of the black-to-white range a hot pixel adds
+DISK_VIEW_SIDES = 64  # sides of the polygon circumscribing a disk light in the view check
+SERIES_UNITS = {"base": None, "light_distance": "m", "light_tilt": "deg", "receiver_tilt": "deg"}
+UNITS = {  # units of capture.json fields without a unit suffix
+    "sensor.responsivity": "e-/(W m^-2 sr^-1 s)",
+    "scene": "as in docs/scene.md: m, W/(m^2 sr), W/sr",
+}
+DEFAULT_UNKNOWN = {RectLight: ("light.radiance", "light.size"), DiskLight: ("light.radiance", "light.radius"),
+                   PolygonLight: ("light.radiance",), PointLight: ("light.intensity",)}
+
+Progress = Callable[[int, int, str], None]
+
+
+@dataclasses.dataclass(frozen=True)
+class FramePlan:
+    """One frame to write: its pose, exposure time [s] and file name."""
+
+    index: int
+    pose: int
+    exposure_time_s: float
+    file: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """A checked scene + plan, ready to render.
+
+    Attributes:
+        scene: the scene at the base pose.
+        plan: the plan.
+        camera: the pinhole camera.
+        sensor: the sensor (responsivity from the spectral data).
+        poses: base pose, then the series poses.
+        frames: every frame, pose by pose.
+        unknown: scene fields written as null in capture.json.
+        fiducial_pixels: per pose, the fiducials' pixel positions, shape (F, 2).
+    """
+
+    scene: Scene
+    plan: CapturePlan
+    camera: PinholeCamera
+    sensor: Sensor
+    poses: tuple[Pose, ...]
+    frames: tuple[FramePlan, ...]
+    unknown: tuple[str, ...]
+    fiducial_pixels: tuple[np.ndarray, ...]
+
+
+def build_camera(plan: CapturePlan, dtype=jnp.float64) -> PinholeCamera:
+    """The plan's camera as a :class:`render.camera.PinholeCamera`."""
+    c = plan.camera
+    return look_at(c.position, c.look_at, c.up, c.focal_length_m, c.sensor_size_m, c.resolution, dtype=dtype)
+
+
+def build_sensor(plan: CapturePlan, dtype=jnp.float64) -> Sensor:
+    """The plan's sensor, its responsivity from the camera's spectral sensitivities and the illuminant."""
+    s = plan.sensor
+    responsivity = spectral.channel_responsivity(s.spectral_sensitivities, s.illuminant, s.f_number,
+                                                 plan.camera.pixel_pitch_m, s.peak_quantum_efficiency)
+    return Sensor(responsivity=jnp.asarray(responsivity, dtype), gain=jnp.asarray(s.gain_e_per_dn, dtype),
+                  read_noise=jnp.asarray(s.read_noise_e, dtype), black_level=jnp.asarray(s.black_level_dn, dtype),
+                  white_level=jnp.asarray(s.white_level_dn, dtype), bit_depth=s.bit_depth)
+
+
+def unknown_fields(scene: Scene, plan: CapturePlan) -> tuple[str, ...]:
+    """The scene fields the experimenter does not know: the plan's list, checked against the
+    light's shape, or by default the light's emission and size and the receiver's albedo."""
+    kind = type(scene.light)
+    if plan.unknown is None:
+        return DEFAULT_UNKNOWN[kind] + ("receiver.albedo",)
+    light_keys = set(scene_to_dict(scene)["light"])
+    for k, name in enumerate(plan.unknown):
+        if name.startswith("light.") and name.split(".", 1)[1] not in light_keys:
+            shape = scene_to_dict(scene)["light"]["shape"]
+            raise PlanError(f"plan.unknown[{k}] = {name!r} does not apply to a {shape} light")
+    return tuple(plan.unknown)
+
+
+def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
+    """Check that the plan can photograph the scene, and build the set-up.
+
+    Raises:
+        PlanError: a series that does not apply (tilting a point light), a
+            camera behind the receiver or not filled by it, fiducials outside
+            the frame or hidden by an occluder, the light in the camera's view, or unknown fields that
+            the light does not have. Nothing is written.
+    """
+    camera = build_camera(plan, dtype)
+    try:
+        poses = tuple(capture_poses(scene, plan.series))
+    except ValueError as error:
+        raise PlanError(f"plan.series.light_tilt: {error}") from None
+    fiducial_pixels = tuple(_check_view(pose, camera, plan, index) for index, pose in enumerate(poses))
+    frames = []
+    for index, pose in enumerate(poses):
+        exposures = plan.exposures_s if pose.kind == "base" else _series_of(plan, pose.kind).exposures_s
+        for exposure in exposures:
+            number = len(frames)
+            frames.append(FramePlan(number, index, float(exposure), f"{FRAMES_DIR}/frame_{number:03d}.dng"))
+    return Setup(scene=scene, plan=plan, camera=camera, sensor=build_sensor(plan, dtype), poses=poses,
+                 frames=tuple(frames), unknown=unknown_fields(scene, plan), fiducial_pixels=fiducial_pixels)
+
+
+def _series_of(plan: CapturePlan, kind: str):
+    return next(s for s in plan.series if s.kind == kind)
+
+
+def _pose_name(pose: Pose) -> str:
+    if pose.kind == "base":
+        return "the scene's geometry"
+    return f"{pose.kind} {pose.value:g} {SERIES_UNITS[pose.kind]}"
+
+
+def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int) -> np.ndarray:
+    """Raise PlanError unless the camera sees the receiver of ``pose`` across the whole frame; return
+    the fiducials' pixel positions (F, 2)."""
+    receiver = pose.scene.receiver
+    where = "" if pose.kind == "base" else f" at {_pose_name(pose)}"
+    height = float((np.asarray(camera.position) - np.asarray(receiver.origin)) @ np.asarray(receiver.normal))
+    if not height > 0.0:
+        raise PlanError(f"plan.camera.position {_show(camera.position)} m is on the unlit side of the receiver "
+                        f"plane{where} ({height:.4g} m along its normal): the camera does not see the receiver")
+    hits, light_blocked = (np.asarray(a) for a in _view_masks(pose.scene, camera))
+    if not hits.any():
+        raise PlanError(f"plan.camera does not see the receiver{where}: no pixel ray from "
+                        f"{_show(camera.position)} m towards {_show(plan.camera.look_at)} m meets its plane")
+    if not hits.all():
+        raise PlanError(f"plan.camera: {np.count_nonzero(~hits)} of {hits.size} pixels look above the receiver's "
+                        f"horizon{where} (the receiver must fill the frame); aim lower or use a longer focal_length_m")
+    if light_blocked.any():
+        raise PlanError(f"plan.camera: the light hides the receiver from {np.count_nonzero(light_blocked)} pixels{where}; "
+                        f"move the camera so that the light is out of its view")
+    st = jnp.asarray(plan.fiducials_st_m, camera.position.dtype)
+    pixels, depth = project(camera, receiver_points(receiver, st[:, 0], st[:, 1]))
+    pixels, depth = np.asarray(pixels, np.float64), np.asarray(depth)
+    world = receiver_points(receiver, st[:, 0], st[:, 1])
+    in_view = np.asarray(raytrace.visible(pose.scene.occluders, jnp.broadcast_to(camera.position, world.shape), world))
+    nx, ny = camera.resolution
+    for k, ((px, py), z) in enumerate(zip(pixels, depth)):
+        if not (z > 0.0 and 0.0 <= px <= nx - 1 and 0.0 <= py <= ny - 1):
+            raise PlanError(f"plan.fiducials_st_m[{k}] = {_show(plan.fiducials_st_m[k])} m projects to pixel "
+                            f"({px:.1f}, {py:.1f}){where}, outside the {nx} x {ny} px frame")
+        if not in_view[k]:
+            raise PlanError(f"plan.fiducials_st_m[{k}] = {_show(plan.fiducials_st_m[k])} m is hidden from the "
+                            f"camera by an occluder{where}")
+    return pixels
+
+
+@jax.jit
+def _view_masks(scene: Scene, camera: PinholeCamera):
+    """(hits, light_blocked), shape (ny, nx): pixel rays that meet the receiver plane in front of the
+    camera, and lines of sight to the receiver that cross the light."""
+    x, y = pixel_centers(camera)
+    _, points, hits = pixel_to_receiver(camera, scene.receiver, x, y)
+    points = jnp.where(hits[..., None], points, scene.receiver.origin)
+    return hits, hits & ~_light_view_clear(scene, camera, points)
+
+
+def _light_view_clear(scene: Scene, camera: PinholeCamera, points) -> jax.Array:
+    """True where the light's surface does not cross the line of sight camera -> receiver point."""
+    light = scene.light
+    if isinstance(light, PointLight):
+        return jnp.ones(points.shape[:-1], bool)
+    if isinstance(light, RectLight):
+        vertices = rect_vertices(light)
+    elif isinstance(light, PolygonLight):
+        vertices = light.vertices
+    else:  # a polygon circumscribing the disk: errs towards refusing
+        vertices = _circumscribed_polygon(light, DISK_VIEW_SIDES)
+    origin = raytrace.split_components(jnp.broadcast_to(camera.position, points.shape))
+    target = raytrace.split_components(points)
+    hits = raytrace.segment_hits_polygon(vertices, origin, target, raytrace.default_t_eps(points.dtype))
+    return ~hits
+
+
+def _circumscribed_polygon(light: DiskLight, sides: int):
+    """A regular polygon [m], (sides, 3), whose inscribed circle is the disk."""
+    normal = light.normal
+    helper = jnp.where(jnp.abs(normal[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], normal.dtype),
+                       jnp.array([0.0, 1.0, 0.0], normal.dtype))
+    u = jnp.cross(normal, helper)
+    u = u / jnp.linalg.norm(u)
+    v = jnp.cross(normal, u)
+    angles = 2 * np.pi * np.arange(sides) / sides
+    radius = light.radius / np.cos(np.pi / sides)
+    return light.center + radius * (jnp.asarray(np.cos(angles))[:, None] * u + jnp.asarray(np.sin(angles))[:, None] * v)
+
+
+def _show(values) -> str:
+    return "[" + ", ".join(f"{float(v):.6g}" for v in np.asarray(values).ravel()) + "]"
+
+
+# --- rendering and writing ---------------------------------------------------------------------
+
+
+@jax.jit
+def _electron_rate(scene: Scene, camera: PinholeCamera, sensor: Sensor, channel, illumination):
+    """Mean photo-electrons per second of exposure, every pixel [e-/s], shape (ny, nx)."""
+    x, y = pixel_centers(camera)
+    radiance_seen, _ = pixel_radiance(scene, camera, x, y)
+    return mean_electrons(sensor, radiance_seen, 1.0, channel, illumination)
+
+
+@jax.jit
+def _draw(key, sensor: Sensor, electrons):
+    return simulate_raw(key, sensor, electrons)
+
+
+def illumination_map(setup: Setup) -> tuple[np.ndarray, np.ndarray | None]:
+    """(relative illumination a, flat-field map F or None) of every pixel, shape (ny, nx)."""
+    camera = setup.camera
+    x, y = pixel_centers(camera)
+    falloff = setup.plan.sensor.flat_field_falloff
+    flat = np.asarray(radial_flat_field(camera, x, y, falloff)) if falloff > 0.0 else None
+    cos4 = setup.plan.sensor.relative_illumination == "cos4"
+    a = relative_illumination(camera, x, y, cos4=cos4, flat_field=None if flat is None else jnp.asarray(flat))
+    return np.asarray(a), flat
+
+
+def hot_pixels(setup: Setup, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices of the hot pixels and the DN each adds (fixed over all frames)."""
+    nx, ny = setup.camera.resolution
+    count = int(round(setup.plan.hot_pixel_fraction * nx * ny))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, HOT_PIXEL_STREAM]))
+    index = np.sort(rng.choice(nx * ny, size=count, replace=False))
+    span = setup.plan.sensor.white_level_dn - setup.plan.sensor.black_level_dn
+    offset = np.round(rng.uniform(*HOT_PIXEL_OFFSET, size=count) * span)
+    return index, offset
+
+
+def frame_key(seed: int, frame_index: int) -> jax.Array:
+    """The noise key of one frame: the seed's key folded with the frame number."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), frame_index)
+
+
+def render_frames(setup: Setup, seed: int, progress: Progress | None = None):
+    """Yield (frame, mosaic uint16 (ny, nx)) for every frame of the set-up, in order."""
+    nx, ny = setup.camera.resolution
+    channel = jnp.asarray(cfa_channels(setup.plan.sensor.cfa_pattern, (ny, nx)))
+    illumination, _ = illumination_map(setup)
+    hot_index, hot_offset = hot_pixels(setup, seed)
+    white = setup.plan.sensor.white_level_dn
+    rate, rate_pose = None, None
+    for frame in setup.frames:
+        if frame.pose != rate_pose:
+            rate = _electron_rate(setup.poses[frame.pose].scene, setup.camera, setup.sensor, channel,
+                                  jnp.asarray(illumination))
+            rate_pose = frame.pose
+        raw = np.array(_draw(frame_key(seed, frame.index), setup.sensor, rate * frame.exposure_time_s)).reshape(-1)
+        raw[hot_index] = np.minimum(raw[hot_index] + hot_offset, white)
+        yield frame, raw.reshape(ny, nx).astype(np.uint16)
+        if progress is not None:
+            progress(frame.index + 1, len(setup.frames), frame.file)
+
+
+def dng_metadata(setup: Setup, frame: FramePlan) -> DngMetadata:
+    """The DNG tags of one frame."""
+    s = setup.plan.sensor
+    return DngMetadata(
+        cfa_pattern=s.cfa_pattern, black_level=int(s.black_level_dn), white_level=int(s.white_level_dn),
+        exposure_time_s=frame.exposure_time_s, iso=s.iso,
+        color_matrix1=tuple(float(v) for v in spectral.xyz_to_camera_matrix(s.spectral_sensitivities).ravel()),
+        as_shot_neutral=tuple(float(v) for v in spectral.as_shot_neutral(np.asarray(setup.sensor.responsivity))),
+        make=s.make, model=s.model, unique_camera_model=f"{s.make} {s.model}",
+        calibration_illuminant1=spectral.CALIBRATION_ILLUMINANT_D65,
+    )
+
+
+def write_capture(directory, setup: Setup, seed: int, plan_data: dict | None = None, force: bool = False,
+                  progress: Progress | None = None) -> Path:
+    """Write the capture directory for a prepared set-up, atomically.
+
+    Args:
+        directory: the directory to create. Missing parents are created.
+        setup: from :func:`prepare`.
+        seed: noise seed (a non-negative integer).
+        plan_data: the plan as parsed JSON, copied into truth.json.
+        force: replace ``directory`` if it exists.
+        progress: called as progress(frames_done, frames_total, file) after
+            each frame.
+
+    Returns:
+        The directory's path.
+
+    Raises:
+        FileExistsError: ``directory`` exists and ``force`` is False.
+    """
+    target = Path(directory)
+    if target.exists() and not force:
+        raise FileExistsError(f"output directory exists: {target} (give --force to replace it)")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+    try:
+        (staging / FRAMES_DIR).mkdir()
+        for frame, mosaic in render_frames(setup, seed, progress):
+            write_dng(str(staging / frame.file), mosaic, dng_metadata(setup, frame))
+            if setup.plan.write_tiff:
+                write_linear_tiff(str(staging / _tiff_name(frame)), mosaic)
+        _, flat = illumination_map(setup)
+        if flat is not None:
+            np.save(staging / FLAT_FIELD_FILE, flat.astype(np.float32), allow_pickle=False)
+        _write_json(staging / CAPTURE_FILE, capture_document(setup, flat is not None))
+        _write_json(staging / TRUTH_FILE, truth_document(setup, seed, plan_data))
+        _replace(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return target
+
+
+def _replace(staging: Path, target: Path) -> None:
+    if not target.exists():
+        os.rename(staging, target)
+        return
+    retired = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
+    os.rename(target, retired / target.name)
+    os.rename(staging, target)
+    shutil.rmtree(retired, ignore_errors=True)
+
+
+def _tiff_name(frame: FramePlan) -> str:
+    return frame.file[: -len(".dng")] + ".tiff"
+
+
+def _write_json(path: Path, document: dict) -> None:
+    path.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+
+
+# --- the JSON documents --------------------------------------------------------------------------
+
+
+def _scene_as_known(scene: Scene, unknown) -> dict:
+    data = scene_to_dict(scene)
+    for name in unknown:
+        section, key = name.split(".", 1)
+        data[section][key] = None
+    return data
+
+
+def capture_document(setup: Setup, has_flat_field: bool) -> dict:
+    """The capture.json document: what the experimenter knows (no true unknowns, no noise)."""
+    plan, camera = setup.plan, setup.plan.camera
+    s = plan.sensor
+    poses = []
+    for index, pose in enumerate(setup.poses):
+        fiducials = [{"receiver_st_m": [float(a) for a in st], "pixel_xy": [float(a) for a in xy]}
+                     for st, xy in zip(plan.fiducials_st_m, setup.fiducial_pixels[index])]
+        poses.append({"index": index, "series": pose.kind, "value": pose.value, "unit": SERIES_UNITS[pose.kind],
+                      "scene": _scene_as_known(pose.scene, setup.unknown), "fiducials": fiducials})
+    frames = []
+    for frame in setup.frames:
+        record = {"file": frame.file, "pose": frame.pose, "exposure_time_s": frame.exposure_time_s, "iso": s.iso}
+        if plan.write_tiff:
+            record["tiff"] = _tiff_name(frame)
+        frames.append(record)
+    return {
+        "format_version": FORMAT_VERSION,
+        "kind": "shadowfit.capture",
+        "description": plan.description,
+        "units": UNITS,
+        "camera": {
+            "model": "pinhole",
+            "position_m": camera.position.tolist(), "look_at_m": camera.look_at.tolist(), "up": camera.up.tolist(),
+            "focal_length_m": camera.focal_length_m, "sensor_size_m": list(camera.sensor_size_m),
+            "resolution_px": list(camera.resolution),
+        },
+        "sensor": {
+            "cfa_pattern": s.cfa_pattern, "bit_depth": s.bit_depth, "black_level_dn": s.black_level_dn,
+            "white_level_dn": s.white_level_dn, "gain_e_per_dn": s.gain_e_per_dn, "read_noise_e": s.read_noise_e,
+            "iso": s.iso, "responsivity": [float(k) for k in np.asarray(setup.sensor.responsivity)],
+        },
+        "optics": {"f_number": s.f_number, "relative_illumination": s.relative_illumination,
+                   "flat_field": FLAT_FIELD_FILE if has_flat_field else None},
+        "unknown": list(setup.unknown),
+        "scene": _scene_as_known(setup.scene, setup.unknown),
+        "poses": poses,
+        "frames": frames,
+    }
+
+
+def truth_document(setup: Setup, seed: int, plan_data: dict | None) -> dict:
+    """The truth.json document: every true parameter of the synthesis."""
+    s = setup.plan.sensor
+    hot_index, hot_offset = hot_pixels(setup, seed)
+    nx, _ = setup.camera.resolution
+    return {
+        "format_version": FORMAT_VERSION,
+        "kind": "shadowfit.truth",
+        "seed": seed,
+        "scene": scene_to_dict(setup.scene),
+        "poses": [{"index": k, "series": p.kind, "value": p.value, "scene": scene_to_dict(p.scene)}
+                  for k, p in enumerate(setup.poses)],
+        "sensor": {**dataclasses.asdict(s), "responsivity": [float(k) for k in np.asarray(setup.sensor.responsivity)],
+                   "pixel_pitch_m": setup.plan.camera.pixel_pitch_m},
+        "hot_pixels": {"rows": (hot_index // nx).tolist(), "cols": (hot_index % nx).tolist(),
+                       "offset_dn": hot_offset.tolist()},
+        "plan": plan_data,
+    }

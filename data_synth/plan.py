@@ -1,0 +1,338 @@
+"""Capture plans: what to photograph, with which camera and sensor (JSON in, checked dataclasses out).
+
+A plan says where the camera is, what sensor it has, which exposures to take
+and which series to record (the light at several distances or tilts, the
+receiver at several tilts). Every problem is a :class:`PlanError` whose one
+line names the field path, the value and the unit, e.g.
+``plan.exposures_s[1] must be > 0 s, got 0``. The format is documented in
+``docs/capture.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import numbers
+from pathlib import Path
+
+import numpy as np
+
+from render.bayer import CFA_PATTERNS
+from render.sensor import max_dn
+from shadowfit import _fields as fields
+from shadowfit._fields import SceneError
+
+FORMAT_VERSION = 1
+DEFAULT_PLAN_PATH = Path(__file__).resolve().parent / "data" / "default_plan.json"  # package data
+DEFAULT_CAPTURE_SCENE_PATH = Path(__file__).resolve().parent / "data" / "default_capture_scene.json"
+MIN_RESOLUTION = 22  # px: LibRaw refuses smaller frames
+SERIES_KINDS = {"light_distance": ("offsets_m", "m"), "light_tilt": ("angles_deg", "deg"),
+                "receiver_tilt": ("angles_deg", "deg")}
+RELATIVE_ILLUMINATION = ("cos4", "none")
+MAX_BIT_DEPTH = 16  # bits: DNG frames are stored as 16-bit samples
+MAX_TILT_DEG = 89.0  # deg: |tilt| at or beyond the grazing limit is refused
+UNKNOWN_FIELDS = ("light.radiance", "light.size", "light.radius", "light.intensity", "receiver.albedo")
+
+
+class PlanError(SceneError):
+    """A capture plan is malformed; the message is one line naming the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraPlan:
+    """A pinhole camera aimed with look-at (see :func:`render.camera.look_at`).
+
+    Attributes:
+        position, look_at, up: float64 arrays (3,) [m] (up: a direction).
+        focal_length_m: focal length f [m].
+        sensor_size_m: (width, height) [m].
+        resolution: (nx, ny) [px], both even (Bayer cells).
+    """
+
+    position: np.ndarray
+    look_at: np.ndarray
+    up: np.ndarray
+    focal_length_m: float
+    sensor_size_m: tuple[float, float]
+    resolution: tuple[int, int]
+
+    @property
+    def pixel_pitch_m(self) -> float:
+        """Pixel pitch p = sensor width / nx [m]."""
+        return self.sensor_size_m[0] / self.resolution[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorPlan:
+    """Sensor, optics and spectral set-up.
+
+    Attributes:
+        cfa_pattern: Bayer pattern, one of :data:`render.bayer.CFA_PATTERNS`.
+        bit_depth: ADC bits, 1 to 16.
+        black_level_dn, white_level_dn: [DN].
+        gain_e_per_dn: conversion gain g [e-/DN].
+        read_noise_e: read noise sigma_r [e-].
+        iso: ISO speed written to the files [1].
+        f_number: N [1].
+        peak_quantum_efficiency: eta [1].
+        spectral_sensitivities: colour-science camera data set name.
+        illuminant: colour-science illuminant name (the light's spectrum).
+        relative_illumination: "cos4" or "none".
+        flat_field_falloff: a [1] of the extra radial vignetting map
+            1 - a (r / r_corner)^2 (0: none).
+        make, model: strings written to the files.
+    """
+
+    cfa_pattern: str = "RGGB"
+    bit_depth: int = 14
+    black_level_dn: float = 512.0
+    white_level_dn: float | None = None
+    gain_e_per_dn: float = 1.5
+    read_noise_e: float = 3.0
+    iso: int = 100
+    f_number: float = 4.0
+    peak_quantum_efficiency: float = 0.5
+    spectral_sensitivities: str = "Nikon 5100 (NPL)"
+    illuminant: str = "LED-B3"
+    relative_illumination: str = "cos4"
+    flat_field_falloff: float = 0.0
+    make: str = "shadowfit"
+    model: str = "synthetic"
+
+
+@dataclasses.dataclass(frozen=True)
+class SeriesPlan:
+    """One series: a geometry change repeated over values, each with a bracket.
+
+    Attributes:
+        kind: "light_distance" (values: offsets [m] away from the receiver
+            along the light's normal), "light_tilt" or "receiver_tilt"
+            (values: angles [deg]).
+        values: the offsets or angles.
+        exposures_s: exposure times [s] taken at every value (the plan's
+            bracket where the series gives none).
+    """
+
+    kind: str
+    values: tuple[float, ...]
+    exposures_s: tuple[float, ...] | None
+
+
+@dataclasses.dataclass(frozen=True)
+class CapturePlan:
+    """A checked capture plan.
+
+    Attributes:
+        camera: the camera.
+        sensor: sensor and optics.
+        exposures_s: the bracket at the scene's own geometry [s].
+        series: further series, in plan order.
+        fiducials_st_m: receiver-plane fiducial points (s, t) [m], shape (F, 2).
+        hot_pixel_fraction: fraction [1] of pixels that are hot.
+        unknown: scene fields the experimenter does not know (written as
+            null in capture.json); None: the light's emission and size and
+            the receiver's albedo (see :func:`data_synth.capture.unknown_fields`).
+        write_tiff: also write linear 16-bit TIFF copies of the frames.
+        description: free text.
+    """
+
+    camera: CameraPlan
+    sensor: SensorPlan
+    exposures_s: tuple[float, ...]
+    series: tuple[SeriesPlan, ...] = ()
+    fiducials_st_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+    hot_pixel_fraction: float = 0.0
+    unknown: tuple[str, ...] | None = None
+    write_tiff: bool = False
+    description: str = ""
+
+
+def load_plan(path) -> tuple[CapturePlan, dict]:
+    """Read and check a plan JSON file.
+
+    Returns:
+        (plan, data): the checked plan and the parsed JSON it came from.
+
+    Raises:
+        PlanError: file missing or unreadable, invalid JSON (with line and
+            column) or an invalid plan; the message starts with the file name.
+    """
+    data = fields.read_json(path, "plan", PlanError)
+    try:
+        return plan_from_dict(data), data
+    except PlanError as error:
+        raise PlanError(f"{path}: {error}") from None
+
+
+def load_default_plan() -> tuple[CapturePlan, dict]:
+    """The embedded default plan ``data_synth/data/default_plan.json``."""
+    return load_plan(DEFAULT_PLAN_PATH)
+
+
+def plan_from_dict(data) -> CapturePlan:
+    """Check a parsed plan and build a :class:`CapturePlan`.
+
+    Raises:
+        PlanError: naming the first offending field, its value and unit.
+    """
+    try:
+        return _plan(data)
+    except PlanError:
+        raise
+    except SceneError as error:
+        raise PlanError(str(error)) from None
+
+
+def _plan(data) -> CapturePlan:
+    fields.object_keys(data, "plan", required=("camera", "exposures_s"),
+                       optional=("format_version", "description", "sensor", "series", "fiducials_st_m",
+                                 "hot_pixel_fraction", "unknown", "write_tiff"))
+    if "format_version" in data:
+        version = data["format_version"]
+        if isinstance(version, bool) or version != FORMAT_VERSION:
+            raise PlanError(f"plan.format_version must be {FORMAT_VERSION}, got {fields.show(version)}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise PlanError(f"plan.description must be a string, got {fields.show(description)}")
+    series = data.get("series", {})
+    fields.object_keys(series, "plan.series", required=(), optional=tuple(SERIES_KINDS))
+    fiducials = fields.list_of(data.get("fiducials_st_m", []), "plan.fiducials_st_m")
+    fiducials_st = np.array([fields.vector(p, f"plan.fiducials_st_m[{k}]", 2, "m")
+                             for k, p in enumerate(fiducials)]).reshape(-1, 2)
+    hot = fields.number(data.get("hot_pixel_fraction", 0.0), "plan.hot_pixel_fraction", "")
+    if not 0.0 <= hot < 1.0:
+        raise PlanError(f"plan.hot_pixel_fraction must be in [0, 1), got {fields.show(data['hot_pixel_fraction'])}")
+    unknown = tuple(_unknown(data["unknown"])) if "unknown" in data else None
+    write_tiff = data.get("write_tiff", False)
+    if not isinstance(write_tiff, bool):
+        raise PlanError(f"plan.write_tiff must be true or false, got {fields.show(write_tiff)}")
+    bracket = _exposures(data["exposures_s"], "plan.exposures_s")
+    listed = [_series(kind, series[kind], f"plan.series.{kind}") for kind in SERIES_KINDS if kind in series]
+    return CapturePlan(
+        camera=_camera(data["camera"], "plan.camera"),
+        sensor=_sensor(data.get("sensor", {}), "plan.sensor"),
+        exposures_s=bracket,
+        series=tuple(s if s.exposures_s else dataclasses.replace(s, exposures_s=bracket) for s in listed),
+        fiducials_st_m=fiducials_st, hot_pixel_fraction=hot, unknown=unknown,
+        write_tiff=write_tiff, description=description,
+    )
+
+
+def _camera(data, path) -> CameraPlan:
+    fields.object_keys(data, path, required=("position", "look_at", "focal_length_m", "sensor_size_m", "resolution"),
+                       optional=("up",))
+    position = fields.vector(data["position"], f"{path}.position", 3, "m")
+    target = fields.vector(data["look_at"], f"{path}.look_at", 3, "m")
+    up = fields.vector(data.get("up", [0.0, 0.0, 1.0]), f"{path}.up", 3, "1")
+    view = target - position
+    if not np.linalg.norm(view) > 0.0:
+        raise PlanError(f"{path}.look_at must differ from {path}.position, got {fields.show(data['look_at'])} m")
+    sine = np.linalg.norm(np.cross(view, up)) / (np.linalg.norm(view) * max(np.linalg.norm(up), 1e-300))
+    if not sine > 1e-6:
+        raise PlanError(f"{path}.up must not be parallel to the view direction look_at - position, "
+                        f"got {fields.show(data.get('up', [0.0, 0.0, 1.0]))}")
+    focal = fields.positive(data["focal_length_m"], f"{path}.focal_length_m", "m")
+    size = fields.positive_vector(data["sensor_size_m"], f"{path}.sensor_size_m", 2, "m")
+    items = fields.sequence(data["resolution"], f"{path}.resolution", 2, "even integers in px")
+    resolution = tuple(_integer(v, f"{path}.resolution[{k}]", "px", low=MIN_RESOLUTION) for k, v in enumerate(items))
+    for k, n in enumerate(resolution):
+        if n % 2:
+            raise PlanError(f"{path}.resolution[{k}] must be even (whole 2 x 2 Bayer cells), got {n} px")
+    return CameraPlan(position=position, look_at=target, up=up, focal_length_m=focal,
+                      sensor_size_m=(float(size[0]), float(size[1])), resolution=resolution)
+
+
+def _sensor(data, path) -> SensorPlan:
+    from data_synth import spectral  # colour-science loads lazily, only where a plan is checked
+
+    defaults = SensorPlan()
+    names = [f.name for f in dataclasses.fields(SensorPlan)]
+    fields.object_keys(data, path, required=(), optional=names)
+    merged = {name: data.get(name, getattr(defaults, name)) for name in names}
+    pattern = merged["cfa_pattern"]
+    if pattern not in CFA_PATTERNS:
+        raise PlanError(f"{path}.cfa_pattern must be one of {', '.join(CFA_PATTERNS)}, got {fields.show(pattern)}")
+    bits = merged["bit_depth"]
+    if isinstance(bits, bool) or not isinstance(bits, numbers.Integral) or not 1 <= bits <= MAX_BIT_DEPTH:
+        raise PlanError(f"{path}.bit_depth must be an integer from 1 to {MAX_BIT_DEPTH} bits "
+                        f"(DNG frames hold 16-bit samples), got {fields.show(bits)}")
+    top = max_dn(int(bits))
+    black = fields.nonnegative(merged["black_level_dn"], f"{path}.black_level_dn", "DN")
+    white = top if merged["white_level_dn"] is None else fields.number(
+        merged["white_level_dn"], f"{path}.white_level_dn", "DN")
+    if not white <= top:
+        raise PlanError(f"{path}.white_level_dn must be <= {top} DN (2^{bits} - 1 for {bits} bits), "
+                        f"got {fields.show(merged['white_level_dn'])}")
+    if not black < white:
+        raise PlanError(f"{path}.black_level_dn must be < the white level {white:g} DN, "
+                        f"got {fields.show(merged['black_level_dn'])}")
+    for name in ("black_level_dn", "white_level_dn"):
+        value = black if name == "black_level_dn" else white
+        if value != int(value):
+            raise PlanError(f"{path}.{name} must be a whole number of DN, got {fields.show(merged[name])}")
+    qe = fields.positive(merged["peak_quantum_efficiency"], f"{path}.peak_quantum_efficiency", "")
+    if qe > 1.0:
+        raise PlanError(f"{path}.peak_quantum_efficiency must be in (0, 1], got {fields.show(qe)}")
+    falloff = fields.number(merged["flat_field_falloff"], f"{path}.flat_field_falloff", "")
+    if not 0.0 <= falloff < 1.0:
+        raise PlanError(f"{path}.flat_field_falloff must be in [0, 1), got {fields.show(falloff)}")
+    if merged["relative_illumination"] not in RELATIVE_ILLUMINATION:
+        raise PlanError(f"{path}.relative_illumination must be one of {', '.join(RELATIVE_ILLUMINATION)}, "
+                        f"got {fields.show(merged['relative_illumination'])}")
+    if merged["spectral_sensitivities"] not in spectral.camera_names():
+        raise PlanError(f"{path}.spectral_sensitivities must be one of {', '.join(spectral.camera_names())}, "
+                        f"got {fields.show(merged['spectral_sensitivities'])}")
+    if merged["illuminant"] not in spectral.illuminant_names():
+        raise PlanError(f"{path}.illuminant must be a colour-science illuminant (e.g. D65, A, LED-B3), "
+                        f"got {fields.show(merged['illuminant'])}")
+    for name in ("make", "model"):
+        if not isinstance(merged[name], str) or not merged[name].isascii():
+            raise PlanError(f"{path}.{name} must be an ASCII string, got {fields.show(merged[name])}")
+    return SensorPlan(
+        cfa_pattern=pattern, bit_depth=int(bits), black_level_dn=black, white_level_dn=white,
+        gain_e_per_dn=fields.positive(merged["gain_e_per_dn"], f"{path}.gain_e_per_dn", "e-/DN"),
+        read_noise_e=fields.nonnegative(merged["read_noise_e"], f"{path}.read_noise_e", "e-"),
+        iso=_integer(merged["iso"], f"{path}.iso", "", low=1, high=65535),
+        f_number=fields.positive(merged["f_number"], f"{path}.f_number", ""),
+        peak_quantum_efficiency=qe, spectral_sensitivities=merged["spectral_sensitivities"],
+        illuminant=merged["illuminant"], relative_illumination=merged["relative_illumination"],
+        flat_field_falloff=falloff, make=merged["make"], model=merged["model"],
+    )
+
+
+def _series(kind, data, path) -> SeriesPlan:
+    key, unit = SERIES_KINDS[kind]
+    fields.object_keys(data, path, required=(key,), optional=("exposures_s",))
+    items = fields.list_of(data[key], f"{path}.{key}")
+    if not items:
+        raise PlanError(f"{path}.{key} must list at least one value in {unit}, got []")
+    values = tuple(fields.number(v, f"{path}.{key}[{k}]", unit) for k, v in enumerate(items))
+    for k, value in enumerate(values):
+        if unit == "deg" and not abs(value) < MAX_TILT_DEG:
+            raise PlanError(f"{path}.{key}[{k}] must be within +-{MAX_TILT_DEG:g} deg, got {fields.show(items[k])}")
+    exposures = _exposures(data["exposures_s"], f"{path}.exposures_s") if "exposures_s" in data else None
+    return SeriesPlan(kind=kind, values=values, exposures_s=exposures)
+
+
+def _exposures(value, path) -> tuple[float, ...]:
+    items = fields.list_of(value, path)
+    if not items:
+        raise PlanError(f"{path} must list at least one exposure time in s, got []")
+    return tuple(fields.positive(v, f"{path}[{k}]", "s") for k, v in enumerate(items))
+
+
+def _unknown(value):
+    items = fields.list_of(value, "plan.unknown")
+    for k, item in enumerate(items):
+        if item not in UNKNOWN_FIELDS:
+            raise PlanError(f"plan.unknown[{k}] must be one of {', '.join(UNKNOWN_FIELDS)}, got {fields.show(item)}")
+    return items
+
+
+def _integer(value, path, unit, low=None, high=None) -> int:
+    unit_text = f" {unit}" if unit else ""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise PlanError(f"{path} must be an integer{unit_text}, got {fields.show(value)}")
+    if (low is not None and value < low) or (high is not None and value > high):
+        bounds = f"from {low} to {high}" if high is not None else f">= {low}"
+        raise PlanError(f"{path} must be an integer {bounds}{unit_text}, got {fields.show(value)}")
+    return int(value)
