@@ -28,7 +28,7 @@ import numpy as np
 from data_synth import spectral
 from data_synth.dng import DngMetadata, write_dng
 from data_synth.plan import CapturePlan, PlanError
-from data_synth.series import Pose, capture_poses
+from data_synth.series import Pose, capture_poses, light_center
 from data_synth.tiff import write_linear_tiff
 from render import raytrace
 from render.bayer import cfa_channels
@@ -36,6 +36,7 @@ from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiv
 from render.measurement import pixel_radiance, radial_flat_field, relative_illumination
 from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, receiver_points, rect_vertices
 from render.sensor import Sensor, mean_electrons, simulate_raw
+from shadowfit import _fields as fields
 from shadowfit.scene_file import scene_to_dict
 
 FORMAT_VERSION = 1
@@ -102,7 +103,7 @@ def build_sensor(plan: CapturePlan, dtype=jnp.float64) -> Sensor:
     """The plan's sensor, its responsivity from the camera's spectral sensitivities and the illuminant."""
     s = plan.sensor
     responsivity = spectral.channel_responsivity(s.spectral_sensitivities, s.illuminant, s.f_number,
-                                                 plan.camera.pixel_pitch_m, s.peak_quantum_efficiency)
+                                                 plan.camera.pixel_area_m2, s.peak_quantum_efficiency)
     return Sensor(responsivity=jnp.asarray(responsivity, dtype), gain=jnp.asarray(s.gain_e_per_dn, dtype),
                   read_noise=jnp.asarray(s.read_noise_e, dtype), black_level=jnp.asarray(s.black_level_dn, dtype),
                   white_level=jnp.asarray(s.white_level_dn, dtype), bit_depth=s.bit_depth)
@@ -118,7 +119,7 @@ def unknown_fields(scene: Scene, plan: CapturePlan) -> tuple[str, ...]:
     for k, name in enumerate(plan.unknown):
         if name.startswith("light.") and name.split(".", 1)[1] not in light_keys:
             shape = scene_to_dict(scene)["light"]["shape"]
-            raise PlanError(f"plan.unknown[{k}] = {name!r} does not apply to a {shape} light")
+            raise PlanError(f"plan.unknown[{k}] = {fields.show(name)} does not apply to a {shape} light")
     return tuple(plan.unknown)
 
 
@@ -162,6 +163,11 @@ def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int
     the fiducials' pixel positions (F, 2)."""
     receiver = pose.scene.receiver
     where = "" if pose.kind == "base" else f" at {_pose_name(pose)}"
+    light_height = float((light_center(pose.scene) - np.asarray(receiver.origin)) @ np.asarray(receiver.normal))
+    if not light_height > 0.0:
+        field = "light" if pose.kind == "base" else f"plan.series.{pose.kind} value {pose.value:g} {SERIES_UNITS[pose.kind]}"
+        raise PlanError(f"{field}: the light's centre is {light_height:.4g} m from the receiver plane along its "
+                        f"normal{where}; it must be in front of the receiver (> 0 m)")
     height = float((np.asarray(camera.position) - np.asarray(receiver.origin)) @ np.asarray(receiver.normal))
     if not height > 0.0:
         raise PlanError(f"plan.camera.position {_show(camera.position)} m is on the unlit side of the receiver "
@@ -334,8 +340,10 @@ def write_capture(directory, setup: Setup, seed: int, plan_data: dict | None = N
     target = Path(directory)
     if target.exists() and not force:
         raise FileExistsError(f"output directory exists: {target} (give --force to replace it)")
+    created = [p for p in reversed(target.absolute().parents) if not p.exists()]  # outermost first
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+    os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes it private; give it a normal directory's mode
     try:
         (staging / FRAMES_DIR).mkdir()
         for frame, mosaic in render_frames(setup, seed, progress):
@@ -350,8 +358,19 @@ def write_capture(directory, setup: Setup, seed: int, plan_data: dict | None = N
         _replace(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
+        for parent in reversed(created):  # the parents this call made, innermost first
+            try:
+                parent.rmdir()
+            except OSError:
+                break
         raise
     return target
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _replace(staging: Path, target: Path) -> None:
@@ -437,7 +456,7 @@ def truth_document(setup: Setup, seed: int, plan_data: dict | None) -> dict:
         "poses": [{"index": k, "series": p.kind, "value": p.value, "scene": scene_to_dict(p.scene)}
                   for k, p in enumerate(setup.poses)],
         "sensor": {**dataclasses.asdict(s), "responsivity": [float(k) for k in np.asarray(setup.sensor.responsivity)],
-                   "pixel_pitch_m": setup.plan.camera.pixel_pitch_m},
+                   "pixel_area_m2": setup.plan.camera.pixel_area_m2},
         "hot_pixels": {"rows": (hot_index // nx).tolist(), "cols": (hot_index % nx).tolist(),
                        "offset_dn": hot_offset.tolist()},
         "plan": plan_data,

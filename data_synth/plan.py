@@ -56,9 +56,9 @@ class CameraPlan:
     resolution: tuple[int, int]
 
     @property
-    def pixel_pitch_m(self) -> float:
-        """Pixel pitch p = sensor width / nx [m]."""
-        return self.sensor_size_m[0] / self.resolution[0]
+    def pixel_area_m2(self) -> float:
+        """Pixel area (w / nx)(h / ny) [m^2] (pixels may be non-square)."""
+        return (self.sensor_size_m[0] / self.resolution[0]) * (self.sensor_size_m[1] / self.resolution[1])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +125,8 @@ class CapturePlan:
         camera: the camera.
         sensor: sensor and optics.
         exposures_s: the bracket at the scene's own geometry [s].
-        series: further series, in plan order.
+        series: further series, in the fixed order light_distance,
+            light_tilt, receiver_tilt (whatever their order in the file).
         fiducials_st_m: receiver-plane fiducial points (s, t) [m], shape (F, 2).
         hot_pixel_fraction: fraction [1] of pixels that are hot.
         unknown: scene fields the experimenter does not know (written as
@@ -257,7 +258,7 @@ def _sensor(data, path) -> SensorPlan:
                         f"(DNG frames hold 16-bit samples), got {fields.show(bits)}")
     top = max_dn(int(bits))
     black = fields.nonnegative(merged["black_level_dn"], f"{path}.black_level_dn", "DN")
-    white = top if merged["white_level_dn"] is None else fields.number(
+    white = float(top) if merged["white_level_dn"] is None else fields.number(
         merged["white_level_dn"], f"{path}.white_level_dn", "DN")
     if not white <= top:
         raise PlanError(f"{path}.white_level_dn must be <= {top} DN (2^{bits} - 1 for {bits} bits), "

@@ -7,9 +7,9 @@ power splits into photons and over the colour channels. A grey receiver
 keeps the spectrum, so each channel sees the same L with its own
 responsivity
 
-    k_c = (pi / (4 N^2)) p^2 * eta * integral s(lambda) S_c(lambda) lambda / (h c) dlambda
+    k_c = (pi / (4 N^2)) A_px * eta * integral s(lambda) S_c(lambda) lambda / (h c) dlambda
 
-[e- / (W m^-2 sr^-1 s)], with the f-number N, the pixel pitch p [m], the
+[e- / (W m^-2 sr^-1 s)], with the f-number N, the pixel area A_px [m^2], the
 peak quantum efficiency eta [1], the light's spectrum s normalised to unit
 integral [1/nm], and the channel's relative spectral sensitivity S_c (peak
 1). pi / (4 N^2) is the camera equation's factor from scene radiance to
@@ -70,7 +70,7 @@ def _spectrum(illuminant: str, wavelengths: np.ndarray) -> np.ndarray:
     return values / np.trapezoid(values, wavelengths)
 
 
-def channel_responsivity(camera: str, illuminant: str, f_number: float, pixel_pitch_m: float,
+def channel_responsivity(camera: str, illuminant: str, f_number: float, pixel_area_m2: float,
                          peak_quantum_efficiency: float) -> np.ndarray:
     """Responsivity k_c of the R, G, B channels [e- / (W m^-2 sr^-1 s)].
 
@@ -78,7 +78,7 @@ def channel_responsivity(camera: str, illuminant: str, f_number: float, pixel_pi
         camera: a name from :func:`camera_names`.
         illuminant: the light's spectrum, a name from :func:`illuminant_names`.
         f_number: N [1], > 0.
-        pixel_pitch_m: p [m], > 0.
+        pixel_area_m2: A_px [m^2], > 0 (pitch x pitch for square pixels).
         peak_quantum_efficiency: eta [1], in (0, 1].
 
     Returns:
@@ -89,7 +89,7 @@ def channel_responsivity(camera: str, illuminant: str, f_number: float, pixel_pi
     photons_per_joule = wavelengths * NANOMETRE / (PLANCK_CONSTANT * SPEED_OF_LIGHT)  # [1/J]
     weighted = spectrum[:, None] * sensitivity * photons_per_joule[:, None]
     electrons_per_joule = peak_quantum_efficiency * np.trapezoid(weighted, wavelengths, axis=0)
-    etendue = math.pi / (4.0 * f_number**2) * pixel_pitch_m**2  # [m^2 sr] per pixel
+    etendue = math.pi / (4.0 * f_number**2) * pixel_area_m2  # [m^2 sr] per pixel
     return etendue * electrons_per_joule
 
 

@@ -238,10 +238,12 @@ def _synth(args) -> int:
     plan, plan_data = load_default_plan() if args.plan is None else load_plan(args.plan)
     if args.tiff:
         plan = dataclasses.replace(plan, write_tiff=True)
+        plan_data = {**plan_data, "write_tiff": True}  # truth.json records the plan as run
     setup = prepare(scene, plan)
     nx, ny = setup.camera.resolution
-    print(f"{PROG}: synth: {len(setup.frames)} frames of {nx} x {ny} px in {len(setup.poses)} poses, seed {args.seed}",
-          file=sys.stderr)
+    poses = len(setup.poses)
+    print(f"{PROG}: synth: {len(setup.frames)} frames of {nx} x {ny} px in {poses} pose{'s' if poses > 1 else ''}, "
+          f"seed {args.seed}", file=sys.stderr)
     write_capture(output, setup, args.seed, plan_data, force=args.force, progress=ProgressBar(f"{PROG}: synth"))
     sensor = plan.sensor
     print(f"{PROG}: wrote {output}: {len(setup.frames)} DNG frames ({nx} x {ny} px, {sensor.cfa_pattern}, "

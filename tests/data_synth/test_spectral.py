@@ -14,7 +14,7 @@ CAMERA = "Nikon 5100 (NPL)"
 
 
 def responsivity(illuminant="D65", f_number=4.0, pitch=4.8e-6, qe=0.5, camera=CAMERA):
-    return spectral.channel_responsivity(camera, illuminant, f_number, pitch, qe)
+    return spectral.channel_responsivity(camera, illuminant, f_number, pitch * pitch, qe)
 
 
 def test_scales_with_etendue_and_quantum_efficiency():
