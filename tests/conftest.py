@@ -6,10 +6,23 @@ array. Library code never does this (see the style guide:
 the dtype follows the inputs); float32 tests pass float32 inputs explicitly.
 """
 
+import os
+from pathlib import Path
+
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+# Most of the suite's time is XLA compilation, and many tests compile the same
+# programs (the same renderer on the same shapes, in both pytest-xdist
+# workers). JAX's persistent compilation cache lets a later compile of an
+# identical program load the earlier result; it is keyed by the program, the
+# compile options and the jax/jaxlib versions, so reuse cannot change a result.
+# A fresh checkout starts with an empty cache (what CI measures).
+JAX_CACHE = Path(os.environ.get("SHADOWFIT_TEST_JAX_CACHE", Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"))
+jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
 @pytest.fixture(autouse=True, scope="session")
