@@ -1,0 +1,253 @@
+"""The fitted model: free parameters by name, packed into one vector, through the measurement model.
+
+Parameters (chosen by name, e.g. ``("radiance", "size", "albedo")``):
+
+========== ============================== ========= =========== =========
+name       scene field                    unit      transform   size
+========== ============================== ========= =========== =========
+radiance   light.radiance L               W/(m^2 sr) log        1
+size       light.size (rect) [w, h]       m         log         2
+radius     light.radius (disk) R          m         log         1
+intensity  I = L A of the point model     W/sr      log         1
+albedo     receiver.albedo rho            1         logit       1
+position   light centre c                 m         none        3
+========== ============================== ========= =========== =========
+
+Positive quantities are fitted as logarithms and the albedo as a logit, so
+the solver works on an unbounded vector and every step keeps the scene
+physical. ``position`` moves the light in every pose by the same offset
+(series poses keep their known offsets from the base pose).
+
+The point model (``intensity`` free, no ``size``) is the area light's limit
+of vanishing size: the same shape scaled to ``POINT_SIZE_RATIO`` of its
+distance to the receiver, with radiance I / A, so that its intensity keeps
+the area light's cos(theta_y) emission (a one-sided Lambertian point), which
+an isotropic point light would not.
+
+The residuals are whitened: (measured - predicted) / sigma per pixel and
+frame, sigma^2 the sensor model's variance at the measured value, so that a
+tolerance means the same in float32 and float64 and chi^2 = sum r^2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from render.measurement import pixel_radiance
+from render.scene import DiskLight, PolygonLight, RectLight, Scene
+from render.sensor import QUANTISATION_VARIANCE, mean_electrons
+
+TRANSFORMS = {"radiance": "log", "size": "log", "radius": "log", "intensity": "log", "albedo": "logit",
+              "position": "none"}
+UNITS = {"radiance": "W/(m^2 sr)", "size": "m", "radius": "m", "intensity": "W/sr", "albedo": "1",
+         "position": "m"}
+POINT_SIZE_RATIO = 1e-3  # [1]: the point model's light size over its distance to the receiver centre
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterLayout:
+    """Where each free parameter sits in the packed vector theta.
+
+    Attributes:
+        names: free parameter names, in order.
+        slices: name -> slice into theta.
+        point: True for the point model (intensity instead of radiance and size).
+    """
+
+    names: tuple[str, ...]
+    slices: dict
+    point: bool = False
+
+    @property
+    def size(self) -> int:
+        return max((s.stop for s in self.slices.values()), default=0)
+
+    def labels(self) -> list[str]:
+        """One label per entry of theta: 'radiance', 'size[0]', 'position[2]', ..."""
+        out = []
+        for name in self.names:
+            width = self.slices[name].stop - self.slices[name].start
+            out += [name] if width == 1 else [f"{name}[{k}]" for k in range(width)]
+        return out
+
+
+def parameter_width(name: str, scene: Scene) -> int:
+    """Entries a parameter takes for this scene's light."""
+    if name == "size":
+        if not isinstance(scene.light, RectLight):
+            raise ValueError(f"--free size needs a rect light; this scene's light is a "
+                             f"{type(scene.light).__name__} (use radius for a disk)")
+        return 2
+    if name == "radius" and not isinstance(scene.light, DiskLight):
+        raise ValueError(f"--free radius needs a disk light; this scene's light is a {type(scene.light).__name__}")
+    if name == "position":
+        if isinstance(scene.light, PolygonLight):
+            raise ValueError("--free position is not supported for polygon lights")
+        return 3
+    if name not in TRANSFORMS:
+        raise ValueError(f"unknown free parameter {name!r}; known: {', '.join(TRANSFORMS)}")
+    return 1
+
+
+def layout_for(names: Sequence[str], scene: Scene) -> ParameterLayout:
+    """The packed layout of the named parameters for a scene."""
+    names = tuple(dict.fromkeys(names))
+    point = "intensity" in names
+    if point and ({"radiance", "size", "radius"} & set(names)):
+        raise ValueError("intensity (the point model) excludes radiance, size and radius")
+    slices, start = {}, 0
+    for name in names:
+        width = parameter_width(name, scene)
+        slices[name] = slice(start, start + width)
+        start += width
+    return ParameterLayout(names=names, slices=slices, point=point)
+
+
+def to_theta(name: str, value) -> np.ndarray:
+    """A natural value to its fitted coordinate (log, logit or itself)."""
+    value = np.asarray(value, np.float64)
+    kind = TRANSFORMS[name]
+    if kind == "log":
+        return np.log(value)
+    if kind == "logit":
+        return np.log(value) - np.log1p(-value)
+    return value
+
+
+def from_theta(name: str, theta):
+    """The inverse of :func:`to_theta` (works on JAX arrays)."""
+    kind = TRANSFORMS[name]
+    if kind == "log":
+        return jnp.exp(theta)
+    if kind == "logit":
+        return jax.nn.sigmoid(theta)
+    return theta
+
+
+def natural_jacobian(name: str, theta) -> np.ndarray:
+    """d(natural value)/d(theta), elementwise (for the delta method)."""
+    theta = np.asarray(theta, np.float64)
+    kind = TRANSFORMS[name]
+    if kind == "log":
+        return np.exp(theta)
+    if kind == "logit":
+        s = 1.0 / (1.0 + np.exp(-theta))
+        return s * (1.0 - s)
+    return np.ones_like(theta)
+
+
+def light_center(light):
+    if isinstance(light, PolygonLight):
+        return jnp.mean(light.vertices, axis=0)
+    return light.center
+
+
+def light_area(light):
+    if isinstance(light, RectLight):
+        return light.size[0] * light.size[1]
+    if isinstance(light, DiskLight):
+        return jnp.pi * light.radius**2
+    raise ValueError(f"no area for {type(light).__name__}")
+
+
+def point_scene(scene: Scene, intensity) -> Scene:
+    """The point model of an area-light scene: the same light shrunk to POINT_SIZE_RATIO of its distance."""
+    light = scene.light
+    distance = jnp.abs(jnp.dot(light_center(light) - scene.receiver.origin, scene.receiver.normal))
+    if isinstance(light, RectLight):
+        aspect = light.size / jnp.sqrt(light.size[0] * light.size[1])
+        size = POINT_SIZE_RATIO * distance * aspect
+        light = dataclasses.replace(light, size=size, radiance=intensity / (size[0] * size[1]))
+    elif isinstance(light, DiskLight):
+        radius = POINT_SIZE_RATIO * distance
+        light = dataclasses.replace(light, radius=radius, radiance=intensity / (jnp.pi * radius**2))
+    else:
+        raise ValueError(f"the point model needs a rect or disk light, got {type(light).__name__}")
+    return dataclasses.replace(scene, light=light)
+
+
+def apply(theta, layout: ParameterLayout, scene: Scene, base_center) -> Scene:
+    """The scene with the free parameters of ``theta`` set.
+
+    Args:
+        theta: packed fitted coordinates.
+        layout: their layout.
+        scene: one pose's scene with every fixed value in place.
+        base_center: the base pose's nominal light centre [m] (position
+            offsets are taken relative to it).
+    """
+    light, receiver = scene.light, scene.receiver
+    values = {name: from_theta(name, theta[layout.slices[name]]) for name in layout.names}
+    if "radiance" in values:
+        light = dataclasses.replace(light, radiance=values["radiance"][0])
+    if "size" in values:
+        light = dataclasses.replace(light, size=values["size"])
+    if "radius" in values:
+        light = dataclasses.replace(light, radius=values["radius"][0])
+    if "position" in values:
+        light = dataclasses.replace(light, center=light.center + (values["position"] - base_center))
+    if "albedo" in values:
+        receiver = dataclasses.replace(receiver, albedo=values["albedo"][0])
+    out = dataclasses.replace(scene, light=light, receiver=receiver)
+    if layout.point:
+        out = point_scene(out, values["intensity"][0])
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Observations:
+    """The data of a fit as arrays (a pytree: passed positionally to the solver).
+
+    Attributes:
+        signal: black-subtracted DN, (F, N) over the N fitted pixels.
+        weight: 1 / sigma [1/DN] where used, 0 where masked, (F, N).
+        exposure: exposure times [s], (F,).
+        x, y: pixel coordinates of the N pixels [px], (N,).
+        channel: their colour channels, (N,).
+        illumination: relative illumination a, (N,).
+    """
+
+    signal: jax.Array
+    weight: jax.Array
+    exposure: jax.Array
+    x: jax.Array
+    y: jax.Array
+    channel: jax.Array
+    illumination: jax.Array
+
+
+jax.tree_util.register_dataclass(Observations, data_fields=[f.name for f in dataclasses.fields(Observations)],
+                                 meta_fields=[])
+
+
+def noise_sigma(signal, sensor) -> np.ndarray:
+    """Standard deviation of each measured value [DN] from the sensor model at the measured signal."""
+    electrons = np.maximum(np.asarray(signal), 0.0) * float(sensor.gain)
+    variance = (electrons + float(sensor.read_noise) ** 2) / float(sensor.gain) ** 2 + QUANTISATION_VARIANCE
+    return np.sqrt(variance)
+
+
+def predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, sensor, data: Observations):
+    """Predicted black-subtracted DN of every fitted pixel and frame, (F, N)."""
+    rows = []
+    per_pose = {}
+    for p, scene in enumerate(scenes):
+        if p not in set(frame_pose):
+            continue
+        fitted = apply(theta, layout, scene, base_center)
+        radiance, _ = pixel_radiance(fitted, camera, data.x, data.y)
+        per_pose[p] = mean_electrons(sensor, radiance, 1.0, data.channel, data.illumination) / sensor.gain
+    for f, p in enumerate(frame_pose):
+        rows.append(per_pose[p] * data.exposure[f])
+    return jnp.stack(rows)
+
+
+def whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data: Observations):
+    """(measured - predicted) / sigma, masked pixels 0, flattened (F N,)."""
+    predicted = predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, sensor, data)
+    return ((data.signal - predicted) * data.weight).ravel()

@@ -1,0 +1,93 @@
+"""RESULT.json: a fit's parameters, uncertainties, derived quantities and diagnostics.
+
+Written atomically by the CLI (``shadowfit fit``); format_version 1. Work in
+progress (issue 5): identifiability verdicts and model selection are not
+written yet.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fit import model
+from fit.fitter import FitResult
+
+FORMAT_VERSION = 1
+
+
+def derived_quantities(result: FitResult) -> dict:
+    """Intensity I = L A [W/sr] and flux Phi = pi L A [W] of a rect or disk light, with
+    standard errors by the delta method on the log coordinates."""
+    names = result.layout.names
+    if "radiance" not in names or not ({"size", "radius"} & set(names)):
+        return {}
+    sl_l = result.layout.slices["radiance"]
+    if "size" in names:
+        sl_a = result.layout.slices["size"]
+        area = float(np.prod(result.values["size"]))
+        gradient_index = [sl_l.start] + list(range(sl_a.start, sl_a.stop))
+        weights = [1.0, 1.0, 1.0]
+    else:
+        sl_a = result.layout.slices["radius"]
+        area = math.pi * float(result.values["radius"][0]) ** 2
+        gradient_index = [sl_l.start, sl_a.start]
+        weights = [1.0, 2.0]
+    g = np.zeros(result.layout.size)
+    g[gradient_index] = weights  # d log I / d theta
+    relative = float(np.sqrt(g @ result.covariance_theta @ g))
+    intensity = float(result.values["radiance"][0]) * area
+    return {
+        "intensity": {"value": intensity, "standard_error": intensity * relative, "unit": "W/sr"},
+        "flux": {"value": math.pi * intensity, "standard_error": math.pi * intensity * relative, "unit": "W"},
+    }
+
+
+def result_document(result: FitResult, capture_directory: str, truth: dict | None = None) -> dict:
+    """The RESULT.json document of a fit (``truth``: a parsed truth.json, adds pulls)."""
+    parameters = {}
+    for name in result.layout.names:
+        value, error = result.values[name], result.standard_errors[name]
+        entry = {"value": value.tolist(), "standard_error": error.tolist(), "unit": model.UNITS[name],
+                 "fitted": True, "transform": model.TRANSFORMS[name]}
+        if truth is not None:
+            true = _true_value(name, truth)
+            if true is not None:
+                entry["true"] = true
+                entry["pull"] = ((value - np.asarray(true)) / error).tolist()
+        parameters[name] = entry
+    solution = result.solution
+    return {
+        "format_version": FORMAT_VERSION,
+        "kind": "shadowfit.result",
+        "capture": capture_directory,
+        "model": "point" if result.layout.point else "area",
+        "solver": solution.solver,
+        "converged": solution.converged,
+        "iterations": solution.iterations,
+        "newton_decrement": solution.newton_decrement,
+        "chi2": result.chi2,
+        "dof": result.dof,
+        "reduced_chi2": result.reduced_chi2,
+        "parameters": parameters,
+        "derived": derived_quantities(result),
+        "correlation": {"labels": result.layout.labels(), "matrix": result.correlation.tolist()},
+        "singular_values": result.singular_values.tolist(),
+        "timings_s": result.timings_s,
+    }
+
+
+def _true_value(name, truth):
+    scene = truth["scene"]
+    if name == "radiance":
+        return scene["light"].get("radiance")
+    if name == "size":
+        return scene["light"].get("size")
+    if name == "radius":
+        return scene["light"].get("radius")
+    if name == "albedo":
+        return scene["receiver"]["albedo"]
+    if name == "position":
+        return scene["light"].get("center")
+    return None
