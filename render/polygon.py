@@ -238,6 +238,27 @@ def clip(segments: Segments, height) -> Segments:
     return Segments(tuple(starts), tuple(ends), tuple(present))
 
 
+def clip_stacked(starts, ends, present, height):
+    """:func:`clip` of a stacked contour: fields (3, S, N), present (S, N) -> S + 1 slots.
+
+    One array expression over the slots instead of S unrolled ones (a smaller
+    program to compile); the closing chord is appended as the last slot.
+    """
+    h_a, h_b = height(starts), height(ends)
+    a_in, b_in = h_a >= 0, h_b >= 0
+    crosses = a_in != b_in
+    t = jnp.where(crosses, h_a / jnp.where(crosses, h_a - h_b, 1.0), 0.0)
+    hit = starts + t * (ends - starts)
+    exits = present & a_in & ~b_in
+    enters = present & ~a_in & b_in
+    exit_point = jnp.sum(jnp.where(exits, hit, 0.0), axis=1, keepdims=True)
+    entry_point = jnp.sum(jnp.where(enters, hit, 0.0), axis=1, keepdims=True)
+    starts = jnp.concatenate([jnp.where(a_in, starts, hit), exit_point], axis=1)
+    ends = jnp.concatenate([jnp.where(b_in, ends, hit), entry_point], axis=1)
+    present = jnp.concatenate([present & (a_in | b_in), jnp.any(exits, axis=0, keepdims=True)], axis=0)
+    return starts, ends, present
+
+
 def horizon(normal, base=0.0):
     """Height above the receiver's tangent plane, base + n . p, for :func:`clip`."""
     return lambda p: base + dot(normal, p)
@@ -324,21 +345,23 @@ def _cubature(offsets, apex, normal, light_normal):
 
     Signed fan of triangles (centre, start_k, end_k) over the clipped
     boundary, each integrated with a degree-9 conical product rule. The
-    vertices stay offsets from the light's centre (3, 1) and ``apex`` is the
-    centre relative to each point (3, N), so a small light keeps its shape.
+    vertices stay offsets from the light's centre (3, K, 1) and ``apex`` is
+    the centre relative to each point (3, N), so a small light keeps its
+    shape. All triangles and quadrature points are one array expression.
     """
-    segments = clip(polygon_segments(offsets), horizon(normal, dot(normal, apex)))
-    bary = jnp.asarray(_FAR_BARY, apex.dtype)[:, :, None]  # (Q, 3, 1)
-    weights = jnp.asarray(_FAR_WEIGHTS, apex.dtype)[:, None]  # (Q, 1)
-    total = 0.0
-    for start, end, here in zip(*segments):
-        area = jnp.where(here, 0.5 * dot(cross(start, end), light_normal), 0.0)
-        # Quadrature points relative to x, (3, Q, N).
-        pts = apex[:, None] + bary[:, 1] * start[:, None] + bary[:, 2] * end[:, None]
-        r2 = dot(pts, pts)
-        f = dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2)
-        total = total + area * jnp.sum(weights * f, axis=0)
-    return total
+    starts = jnp.broadcast_to(offsets, offsets.shape[:2] + apex.shape[1:])
+    ends = jnp.roll(starts, -1, axis=1)
+    present = jnp.ones(starts.shape[1:], bool)
+    starts, ends, present = clip_stacked(starts, ends, present, horizon(normal, dot(normal, apex)[None]))
+    area = jnp.where(present, 0.5 * dot(cross(starts, ends), light_normal), 0.0)  # (S, N)
+    bary = jnp.asarray(_FAR_BARY, apex.dtype)  # (Q, 3)
+    weights = jnp.asarray(_FAR_WEIGHTS, apex.dtype)  # (Q,)
+    # Quadrature points relative to x, (3, Q, S, N).
+    pts = (apex[:, None, None, :] + bary[None, :, 1, None, None] * starts[:, None]
+           + bary[None, :, 2, None, None] * ends[:, None])
+    r2 = dot(pts, pts)
+    f = dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2)
+    return jnp.sum(area * jnp.sum(weights[:, None, None] * f, axis=0), axis=0)
 
 
 def polygon_normal(vertices):
@@ -403,13 +426,13 @@ def polygon_irradiance(center, offsets, radiance, points, normal):
     # nothing underflows or overflows (float32 at micrometre scales).
     unit = jnp.maximum(_norm(apex), light_radius)
     unit_far = _norm(apex_far)
-    vertices = relative_vertices(center, offsets, points_t, in_front, stand_in)
-    segments = clip(polygon_segments([v / unit for v in vertices]), horizon(normal))
-    exact = -0.5 * contour_sum(segments, normal)
+    vertices = jnp.stack(relative_vertices(center, offsets, points_t, in_front, stand_in), axis=1) / unit
+    present = jnp.ones(vertices.shape[1:], bool)
+    starts, ends, present = clip_stacked(vertices, jnp.roll(vertices, -1, axis=1), present, horizon(normal))
+    exact = -0.5 * contour_sum_stacked(Segments((starts,), (ends,), (present,)), normal)
     cubed = jax.lax.cond(
         jnp.any(use_far),
-        lambda: _cubature([offsets[k][:, None] / unit_far for k in range(offsets.shape[0])],
-                          apex_far / unit_far, normal, light_normal),
+        lambda: _cubature(offsets.T[:, :, None] / unit_far, apex_far / unit_far, normal, light_normal),
         lambda: jnp.zeros(points.shape[:1], points.dtype),
     )
     factor = jnp.where(far, cubed, exact)
