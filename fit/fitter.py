@@ -16,13 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from fit import model
-from fit.capture_file import Capture
+from fit.capture_file import SATURATION_MARGIN_DN, Capture
+from fit.identify import diagnose
 from fit.solvers import MAX_ITERATIONS, Solution, make_solver, solve
 from render.camera import pixel_centers
 from render.scene import RectLight
 from shadowfit.scene_file import scene_from_dict
 
 PLACEHOLDER = {"radiance": 1.0, "intensity": 1.0, "albedo": 0.5, "size": [1.0, 1.0], "radius": 1.0}  # start values of unknown fields [SI]
+REWEIGHTINGS = 2  # solves with weights from the previous solve's prediction
+CLIP_GUARD_SIGMA = 4.0  # [1]: pixels predicted within this many sigma of the white level are left out
 SIZE_CANDIDATES = (0.05, 0.1, 0.2, 0.4, 0.8)  # start sizes tried, times the light's distance to the receiver [1]
 _COMPILED: dict = {}
 
@@ -42,6 +45,9 @@ class FitResult:
         dof: degrees of freedom (used values - P).
         solution: the solver's report (iterations, converged, ...).
         singular_values: of the whitened Jacobian at the optimum, descending.
+        verdicts: unresolved directions (:func:`fit.identify.diagnose`).
+        used: number of (pixel, frame) values fitted.
+        observations: the data and final weights the optimum is for.
         scenes: every pose's fitted scene.
         timings_s: seconds for "start", "compile_and_solve" (first solve of this
             structure includes compilation), "covariance".
@@ -59,6 +65,9 @@ class FitResult:
     singular_values: np.ndarray
     scenes: tuple
     timings_s: dict
+    verdicts: tuple = ()
+    used: int = 0
+    observations: object = None
 
     @property
     def reduced_chi2(self) -> float:
@@ -103,7 +112,8 @@ def scenes_from_capture(capture: Capture, fill: dict | None = None) -> tuple:
 
 
 def observations(capture: Capture) -> model.Observations:
-    """Every pixel of every frame as fit data; clipped and hot pixels get weight 0."""
+    """Every pixel of every frame as fit data; clipped and hot pixels get weight 0. The weights are
+    the measured values' sigma, for the first solve only (see :func:`reweighted`)."""
     x, y = pixel_centers(capture.camera)
     count = x.size
     signal = capture.signal.reshape(len(capture.signal), count)
@@ -179,8 +189,30 @@ def _aspect(light) -> np.ndarray:
     return size / np.sqrt(size[0] * size[1])
 
 
+def reweighted(capture: Capture, data, residual, theta, args):
+    """Observations weighted by the noise model at the predicted signal, without values predicted
+    within CLIP_GUARD_SIGMA of the white level.
+
+    Weights from the measured values (the first solve's) bias the fit: a
+    value that fluctuated low gets a larger weight, which pulls the emission
+    down by about one electron per pixel, many standard errors over 1e5
+    values. Weights from the model's prediction do not (Pearson's chi^2 in
+    place of Neyman's). A value whose prediction is near the white level is
+    clipped when the noise pushes it up and kept when it pushes it down, so
+    the kept ones are biased low (censoring): those are left out.
+    """
+    weight = np.asarray(data.weight)
+    used = weight > 0
+    predicted = np.asarray(data.signal) - np.asarray(residual(jnp.asarray(theta), *args)).reshape(weight.shape) / np.where(
+        used, weight, 1.0)
+    sigma = model.noise_sigma(predicted, capture.sensor)
+    headroom = float(capture.sensor.white_level) - float(capture.sensor.black_level) - SATURATION_MARGIN_DN
+    kept = used & (predicted + CLIP_GUARD_SIGMA * sigma < headroom)
+    return dataclasses.replace(data, weight=jnp.asarray(np.where(kept, 1.0 / sigma, 0.0)))
+
+
 def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | None = None,
-                max_iterations: int = MAX_ITERATIONS) -> FitResult:
+                max_iterations: int = MAX_ITERATIONS, albedo: float | None = None) -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -189,6 +221,8 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         solver: "lm", "gn" or "lbfgsb".
         start: optional start values {name: natural value} replacing the closed-form start.
         max_iterations: solver iteration limit.
+        albedo: where the receiver's albedo is unknown and not free, the
+            value to hold it at [1] (default: PLACEHOLDER's 0.5).
 
     Returns:
         A :class:`FitResult`. ``result.converged`` is False when the solver
@@ -196,7 +230,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     """
     timings = {}
     clock = time.perf_counter()
-    scenes = scenes_from_capture(capture)
+    scenes = scenes_from_capture(capture, None if albedo is None else {"receiver.albedo": albedo})
     free = default_free(scenes[0]) if free is None else tuple(free)
     layout = model.layout_for(free, scenes[0])
     frame_pose = tuple(int(p) for p in capture.pose)
@@ -210,10 +244,21 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     timings["start"] = time.perf_counter() - clock
     clock = time.perf_counter()
     solution = solve(compiled, residual, jacobian, theta0, args, solver, max_iterations)
+    for _ in range(REWEIGHTINGS):
+        if not np.all(np.isfinite(solution.theta)):
+            break
+        new_data = reweighted(capture, data, residual, solution.theta, args)
+        new_args = (new_data,) + args[1:]
+        new = solve(compiled, residual, jacobian, solution.theta, new_args, solver, max_iterations)
+        if not np.all(np.isfinite(new.theta)):  # diverged (a degenerate model): keep the last finite solve,
+            solution = dataclasses.replace(solution, converged=False)  # reported as not converged
+            break
+        data, args, solution = new_data, new_args, new
     timings["compile_and_solve"] = time.perf_counter() - clock
     clock = time.perf_counter()
     result = summarise(layout, solution, np.asarray(jacobian(jnp.asarray(solution.theta), *args), np.float64),
                        int(np.count_nonzero(np.asarray(data.weight))), scenes, base_center, timings)
+    result = dataclasses.replace(result, observations=data)
     timings["covariance"] = time.perf_counter() - clock
     return result
 
@@ -221,8 +266,13 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
 def summarise(layout, solution: Solution, jac: np.ndarray, used: int, scenes, base_center, timings) -> FitResult:
     """Covariance (J^T J)^-1 of the whitened problem (the noise model is absolute), the delta method
     to natural values, correlations and singular values."""
-    singular = np.linalg.svd(jac, compute_uv=False)
-    covariance = np.linalg.pinv(jac.T @ jac)
+    if not np.all(np.isfinite(jac)):  # the solver left the physical range (solution.converged is False)
+        jac = np.full_like(jac, np.nan)
+        singular = np.full(min(jac.shape), np.nan)
+        covariance = np.full((layout.size, layout.size), np.nan)
+    else:
+        singular = np.linalg.svd(jac, compute_uv=False)
+        covariance = np.linalg.pinv(jac.T @ jac)
     sigma_theta = np.sqrt(np.diag(covariance))
     correlation = covariance / np.outer(sigma_theta, sigma_theta)
     values, errors = {}, {}
@@ -234,4 +284,53 @@ def summarise(layout, solution: Solution, jac: np.ndarray, used: int, scenes, ba
     return FitResult(layout=layout, theta=solution.theta, values=values, standard_errors=errors,
                      covariance_theta=covariance, correlation=correlation, chi2=2.0 * solution.cost,
                      dof=used - layout.size, solution=solution, singular_values=singular, scenes=fitted,
-                     timings_s=timings)
+                     timings_s=timings, verdicts=tuple(diagnose(layout, jac)) if np.all(np.isfinite(jac)) else (),
+                     used=used)
+
+
+def true_theta(layout, truth_scene) -> np.ndarray:
+    """The fitted coordinates of the true parameters (from a truth.json scene dictionary)."""
+    light, receiver = truth_scene["light"], truth_scene["receiver"]
+    theta = np.zeros(layout.size)
+    for name in layout.names:
+        sl = layout.slices[name]
+        value = {"radiance": light.get("radiance"), "size": light.get("size"), "radius": light.get("radius"),
+                 "albedo": receiver.get("albedo"), "position": light.get("center")}.get(name)
+        if name == "intensity":
+            area = (np.prod(light["size"]) if light.get("size") else np.pi * light["radius"] ** 2)
+            value = light["radiance"] * area
+        theta[sl] = model.to_theta(name, value)
+    return theta
+
+
+def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm") -> dict:
+    """Cramer-Rao bound of the natural parameters at the truth: name -> standard deviation.
+
+    The Fisher information J^T J of the whitened residuals at the true
+    parameters, with sigma from the sensor model at the true expected signal
+    (not the measured one) and the capture's masks; the bound is the square
+    root of the diagonal of its inverse, through the delta method.
+
+    Args:
+        capture: the loaded capture.
+        truth: the parsed truth.json.
+        free: the parameter names fitted.
+    """
+    scenes = scenes_from_capture(capture)
+    layout = model.layout_for(tuple(free), scenes[0])
+    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), solver, MAX_ITERATIONS)
+    data = observations(capture)
+    base_center = jnp.asarray(model.light_center(scenes[0].light))
+    theta = jnp.asarray(true_theta(layout, truth["scene"]))
+    unit = dataclasses.replace(data, weight=jnp.asarray(capture.usable.reshape(data.signal.shape), jnp.float64))
+    expected = np.asarray(data.signal) - np.asarray(residual(theta, unit, scenes, base_center, capture.camera,
+                                                             capture.sensor)).reshape(data.signal.shape)
+    sigma = model.noise_sigma(expected, capture.sensor)
+    headroom = float(capture.sensor.white_level) - float(capture.sensor.black_level) - SATURATION_MARGIN_DN
+    kept = capture.usable.reshape(data.signal.shape) & (expected + CLIP_GUARD_SIGMA * sigma < headroom)
+    weight = kept / sigma  # the fitter's own selection (clip_guard), made at the truth
+    weighted = dataclasses.replace(data, weight=jnp.asarray(weight))
+    jac = np.asarray(jacobian(theta, weighted, scenes, base_center, capture.camera, capture.sensor), np.float64)
+    sigma_theta = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
+    return {name: model.natural_jacobian(name, np.asarray(theta)[layout.slices[name]]) * sigma_theta[layout.slices[name]]
+            for name in layout.names}

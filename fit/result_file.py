@@ -91,3 +91,52 @@ def _true_value(name, truth):
     if name == "position":
         return scene["light"].get("center")
     return None
+
+
+def analysis_document(analysis, capture_directory: str, truth: dict | None = None, provenance: dict | None = None) -> dict:
+    """RESULT.json of an :class:`fit.analysis.Analysis`: the chosen fit plus identifiability,
+    fitted combinations, fixed values and the model-selection table."""
+    document = result_document(analysis.result, capture_directory, truth)
+    document["model"] = analysis.model
+    document["model_reason"] = analysis.reason
+    for name in analysis.unidentified:
+        if name in document["parameters"]:
+            document["parameters"][name]["identifiable"] = False
+    document["fixed"] = {name: {"value": value, "unit": model.UNITS[name]} for name, value in analysis.fixed.items()}
+    document["combinations"] = analysis.combinations
+    if truth is not None and "albedo_x_radiance" in analysis.combinations:
+        light, receiver = truth["scene"]["light"], truth["scene"]["receiver"]
+        if light.get("radiance") is not None:
+            entry = analysis.combinations["albedo_x_radiance"]
+            entry["true"] = receiver["albedo"] * light["radiance"]
+            entry["pull"] = (entry["value"] - entry["true"]) / entry["standard_error"]
+    if truth is not None and analysis.model == "point" and "intensity" in document["parameters"]:
+        light = truth["scene"]["light"]
+        area = (light["size"][0] * light["size"][1] if "size" in light and light["size"]
+                else math.pi * light["radius"] ** 2 if light.get("radius") else None)
+        if area is not None:
+            entry = document["parameters"]["intensity"]
+            entry["true"] = light["radiance"] * area
+            entry["pull"] = ((np.asarray(entry["value"]) - entry["true"]) / np.asarray(entry["standard_error"])).tolist()
+    document["identifiability"] = [
+        {"kind": v.kind, "parameters": list(v.parameters), "standard_error": v.standard_error, "message": v.message}
+        for v in analysis.verdicts]
+    document["model_selection"] = list(analysis.selection)
+    if provenance is not None:
+        document["provenance"] = provenance
+    return json_safe(document)
+
+
+def json_safe(value):
+    """The document with NumPy scalars as Python numbers and NaN or infinities as null (JSON has neither)."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value

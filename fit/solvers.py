@@ -27,6 +27,8 @@ with warnings.catch_warnings():
 
 SOLVERS = ("lm", "gn", "lbfgsb")
 GRADIENT_TOLERANCE = 1e-6  # [sigma]: |J^T r| at which the solvers stop, whitened units
+INITIAL_DAMPING = 1e-3  # [1]: LM's initial damping, times the largest diagonal entry of J^T J (Madsen-Nielsen tau)
+NONFINITE_PENALTY = 1e6  # [sigma]: a residual that is not finite (a step out of the physical range) counts as this
 STEP_TOLERANCE = 1e-10  # [1]: LM stops when a step changes theta by less than this, relatively
 NEWTON_DECREMENT_TOLERANCE = 1e-6  # [chi^2]: what the remaining Gauss-Newton step may still gain at convergence
 MAX_ITERATIONS = 100
@@ -72,16 +74,18 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
         tol: stopping tolerance on the gradient norm [sigma].
     """
     residual_fun = jax.jit(residual_fun)  # jacfwd of it (jaxopt's and the caller's) compiles once
+    guarded = jax.jit(lambda theta, *data: _finite_or_penalty(residual_fun(theta, *data)))
     if solver == "lm":
-        algorithm = jaxopt.LevenbergMarquardt(residual_fun=residual_fun, maxiter=max_iterations, tol=tol,
+        algorithm = jaxopt.LevenbergMarquardt(residual_fun=guarded, maxiter=max_iterations, tol=tol,
+                                              damping_parameter=INITIAL_DAMPING,
                                               stop_criterion="madsen-nielsen", xtol=STEP_TOLERANCE, gtol=tol,
                                               solver="cholesky", materialize_jac=True, implicit_diff=False,
                                               jit=False)
     elif solver == "gn":
-        algorithm = jaxopt.GaussNewton(residual_fun=residual_fun, maxiter=max_iterations, tol=tol,
+        algorithm = jaxopt.GaussNewton(residual_fun=guarded, maxiter=max_iterations, tol=tol,
                                        implicit_diff=False, jit=False)
     elif solver == "lbfgsb":
-        cost = jax.jit(jax.value_and_grad(lambda theta, *data: 0.5 * jnp.sum(residual_fun(theta, *data) ** 2)))
+        cost = jax.jit(jax.value_and_grad(lambda theta, *data: 0.5 * jnp.sum(guarded(theta, *data) ** 2)))
         algorithm = jaxopt.LBFGSB(fun=cost, value_and_grad=True, maxiter=max_iterations * 10, tol=tol,
                                   implicit_diff=False, jit=False)
     else:
@@ -98,22 +102,38 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
     return solve
 
 
+def _finite_or_penalty(residuals):
+    """Residuals with NaN or infinities replaced by NONFINITE_PENALTY, so that a solver rejects a step
+    out of the physical range (exp overflow of a log size) instead of accepting NaN."""
+    return jnp.where(jnp.isfinite(residuals), residuals, NONFINITE_PENALTY)
+
+
 def solve(compiled: Callable, residual_fun: Callable, jacobian_fun: Callable, theta0, data, solver: str,
           max_iterations: int = MAX_ITERATIONS) -> Solution:
     """Run a solver from :func:`make_solver` and report honestly whether it converged.
 
-    Converged means the Gauss-Newton step left at the returned point would
+    Converged means the Gauss-Newton step left at the solver's point would
     lower chi^2 by less than ``NEWTON_DECREMENT_TOLERANCE``, i.e. the point is
     within about 1e-3 standard errors of the optimum, whatever the solver's
-    own stopping test said.
+    own stopping test said; that step is then taken (when it lowers chi^2),
+    which brings the point to the optimum within rounding.
     """
     theta, iterations, _ = compiled(jnp.asarray(theta0), *data)
     residuals = np.asarray(residual_fun(theta, *data), np.float64)
     jacobian = np.asarray(jacobian_fun(theta, *data), np.float64)
-    gradient = jacobian.T @ residuals
-    step, *_ = np.linalg.lstsq(jacobian, residuals, rcond=None)
-    decrement = float(gradient @ step)  # predicted chi^2 decrease of the remaining Gauss-Newton step
-    finite = bool(np.all(np.isfinite(residuals)) and np.all(np.isfinite(np.asarray(theta))))
+    finite = bool(np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian))
+                  and np.all(np.isfinite(np.asarray(theta))))
+    if finite:
+        gradient = jacobian.T @ residuals
+        step, *_ = np.linalg.lstsq(jacobian, residuals, rcond=None)
+        decrement = float(gradient @ step)  # predicted chi^2 decrease of the remaining Gauss-Newton step
+        # One Gauss-Newton step polishes the optimum to rounding (quadratic convergence), kept if it helps.
+        polished = np.asarray(theta, np.float64) - step
+        polished_residuals = np.asarray(residual_fun(jnp.asarray(polished), *data), np.float64)
+        if np.all(np.isfinite(polished_residuals)) and polished_residuals @ polished_residuals <= residuals @ residuals:
+            theta, residuals = polished, polished_residuals
+    else:  # a solver that left the physical range: report it, do not hide it
+        gradient, decrement = np.full(jacobian.shape[1], np.nan), float("nan")
     return Solution(theta=np.asarray(theta, np.float64), cost=float(0.5 * residuals @ residuals),
                     iterations=int(iterations), converged=finite and decrement <= NEWTON_DECREMENT_TOLERANCE,
                     gradient_norm=float(np.linalg.norm(gradient)), solver=solver, newton_decrement=decrement)

@@ -45,6 +45,12 @@ Scene file format: docs/scene.md. Exit status: 0 on success, 2 on bad input.
 """
 
 
+def _capture_error():
+    from fit.capture_file import CaptureError
+
+    return CaptureError
+
+
 class _CliError(Exception):
     """A user-facing CLI failure (bad arguments or inputs); reported as one line."""
 
@@ -115,7 +121,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     render_parser.set_defaults(handler=_render)
     _add_synth(commands)
+    _add_fit(commands)
     return parser
+
+
+FIT_DESCRIPTION = """\
+Fit a capture directory (capture.json + raw frames, e.g. from `shadowfit
+synth`): the light's emission and size and the receiver's albedo by default,
+jointly over every frame and exposure, each pixel weighted by the sensor's
+noise model (shot plus read noise); clipped and hot pixels left out. Reports
+values with standard errors, what the data cannot determine (and fits the
+combination they can), and whether an area or a point light is supported.
+"""
+
+FIT_EPILOG = """\
+Free parameters: radiance [W/(m^2 sr)], size [m] (rect), radius [m] (disk),
+albedo [1], position [m] (the light's centre), intensity [W/sr] (point model).
+Exit status: 0 on success (also when a fit did not converge: RESULT.json says
+so), 2 on bad input (one line on stderr, nothing written).
+"""
+
+
+def _add_fit(commands) -> None:
+    fit_parser = commands.add_parser("fit", help="fit a capture directory and write RESULT.json",
+                                     description=FIT_DESCRIPTION, epilog=FIT_EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    fit_parser.add_argument("capture", metavar="DIR", help="capture directory (docs/capture.md)")
+    fit_parser.add_argument("-o", "--output", required=True, metavar="RESULT.json",
+                            help="result file (written atomically; its directory must exist)")
+    fit_parser.add_argument("--free", metavar="NAMES",
+                            help="comma-separated free parameters (default: radiance,size,albedo for a rect light)")
+    fit_parser.add_argument("--solver", choices=("lm", "gn", "lbfgsb"), default="lm",
+                            help="Levenberg-Marquardt (default), Gauss-Newton or L-BFGS-B (jaxopt)")
+    fit_parser.add_argument("--truth", metavar="truth.json", help="also report the truth and pulls (estimate - true) / sigma")
+    fit_parser.add_argument("--no-model-selection", action="store_true",
+                            help="fit only the given model (no point-model comparison)")
+    fit_parser.set_defaults(handler=_fit)
 
 
 SYNTH_DESCRIPTION = """\
@@ -182,7 +223,7 @@ def main(argv=None) -> int:
         return args.handler(args)
     except SystemExit as exit_:  # --help
         return exit_.code if isinstance(exit_.code, int) else USAGE_ERROR
-    except (_CliError, SceneError, OSError) as error:
+    except (_CliError, SceneError, OSError, _capture_error()) as error:
         message = " ".join(str(error).split()) or type(error).__name__
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return USAGE_ERROR
@@ -249,6 +290,60 @@ def _synth(args) -> int:
     print(f"{PROG}: wrote {output}: {len(setup.frames)} DNG frames ({nx} x {ny} px, {sensor.cfa_pattern}, "
           f"{sensor.bit_depth}-bit), capture.json, truth.json")
     return 0
+
+
+def _fit(args) -> int:
+    """The ``fit`` subcommand."""
+    import json
+
+    from fit.analysis import analyse
+    from fit.capture_file import load_capture
+    from fit.result_file import analysis_document
+
+    output = Path(args.output)
+    if output.is_dir():
+        raise _CliError(f"-o/--output {output} is a directory, expected a file path")
+    if not output.parent.is_dir():
+        raise _CliError(f"-o/--output: output directory {output.parent} does not exist")
+    truth = None
+    if args.truth is not None:
+        try:
+            truth = json.loads(Path(args.truth).read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as error:
+            raise _CliError(f"--truth {args.truth}: cannot read ({error})") from None
+        if not isinstance(truth, dict) or truth.get("kind") != "shadowfit.truth":
+            raise _CliError(f"--truth {args.truth}: not a truth.json (kind must be \"shadowfit.truth\")")
+    free = None if args.free is None else tuple(n.strip() for n in args.free.split(",") if n.strip())
+    say = lambda message: print(f"{PROG}: fit: {message}", file=sys.stderr, flush=True)  # noqa: E731
+    say(f"loading {args.capture}")
+    capture = load_capture(args.capture)
+    say(f"{len(capture.signal)} frames, {int(capture.usable.sum())} usable pixel values "
+        f"({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot pixels)")
+    try:
+        analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say)
+    except ValueError as error:  # a free parameter the scene does not have
+        raise _CliError(f"--free: {error}") from None
+    document = analysis_document(analysis, str(args.capture), truth)
+    with staged_outputs() as stage:
+        stage.json(output, document)
+    result = analysis.result
+    state = "converged" if result.converged else "DID NOT CONVERGE"
+    print(f"{PROG}: wrote {output}: {analysis.model} model, {state} in {result.solution.iterations} iterations, "
+          f"chi2/dof = {result.reduced_chi2:.4g}")
+    for name in result.layout.names:
+        values = ", ".join(f"{v:.6g} +- {e:.2g}" for v, e in zip(result.values[name], result.standard_errors[name]))
+        print(f"  {name} = {values} {model_units(name)}")
+    for name, entry in analysis.combinations.items():
+        print(f"  {name} = {entry['value']:.6g} +- {entry['standard_error']:.2g} {entry['unit']}")
+    for verdict in analysis.verdicts:
+        print(f"  note: {verdict.message}")
+    return 0
+
+
+def model_units(name):
+    from fit.model import UNITS
+
+    return UNITS[name]
 
 
 def _output_paths(args) -> tuple[Path, Path | None]:

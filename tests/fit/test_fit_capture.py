@@ -1,7 +1,7 @@
 """Fitting a synthetic capture written through DNG (issue 5, first part).
 
 One capture of a rect light with a reference patch (so albedo and radiance
-separate), fitted for radiance, size and albedo: the estimates lie within
+separate), fitted for radiance, size, albedo and the light's position: the estimates lie within
 4.5 standard errors of the truth, chi^2 agrees with its degrees of freedom,
 the hot pixels are found, and the optimum agrees with
 scipy.optimize.least_squares on the same residuals.
@@ -18,52 +18,36 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from data_synth.capture import prepare, write_capture
-from data_synth.plan import plan_from_dict
 from fit import CaptureError, fit_capture, load_capture, result_document
-from fit.fitter import _functions, observations, scenes_from_capture
+from fit.fitter import _functions, scenes_from_capture
 from fit import model
-from shadowfit.scene_file import scene_from_dict
+from fit.solvers import MAX_ITERATIONS
+from tests.fit.synthetic import FREE, NX, NY, write
 
-NX, NY = 96, 64  # px
-PITCH = 4.8e-6  # m
-SCENE = {
-    "light": {"shape": "rect", "center": [0.0, 0.0, 1.0], "normal": [0.0, 0.0, -1.0], "u_axis": [1.0, 0.0, 0.0],
-              "size": [0.5, 0.5], "radiance": 100.0},
-    "receiver": {"albedo": 0.8, "patches": [{"center": [0.0, 0.0], "size": [0.2, 0.2], "albedo": 0.95}]},
-}
-PLAN = {
-    "camera": {"position": [0.0, -2.0, 1.2], "look_at": [0.0, 0.2, 0.0], "up": [0.0, 0.0, 1.0],
-               "focal_length_m": 0.75e-3, "sensor_size_m": [NX * PITCH, NY * PITCH], "resolution": [NX, NY]},
-    "exposures_s": [0.001, 0.002, 0.004, 0.008],
-    "hot_pixel_fraction": 0.001,
-}
 Z = 4.5
 
 
 @pytest.fixture(scope="module")
 def capture_dir(tmp_path_factory):
-    scene, _ = scene_from_dict(SCENE)
-    setup = prepare(scene, plan_from_dict(PLAN))
-    return write_capture(tmp_path_factory.mktemp("fit") / "capture", setup, seed=3, plan_data=PLAN)
+    return write(tmp_path_factory.mktemp("fit") / "capture", seed=3)
 
 
 @pytest.fixture(scope="module")
 def fitted(capture_dir):
     capture = load_capture(capture_dir)
-    return capture, fit_capture(capture)
+    return capture, fit_capture(capture, FREE)
 
 
 def test_recovers_radiance_size_albedo_within_their_errors(capture_dir, fitted):
     capture, result = fitted
     truth = json.loads((capture_dir / "truth.json").read_text())
     assert result.converged and result.solution.newton_decrement < 1e-6
-    true = {"radiance": [100.0], "size": [0.5, 0.5], "albedo": [0.8]}
+    true = {"radiance": [100.0], "size": [0.5, 0.5], "albedo": [0.8], "position": [0.0, 0.0, 1.0]}
     for name, values in true.items():
         pull = (result.values[name] - np.array(values)) / result.standard_errors[name]
         assert np.all(np.abs(pull) < Z), (name, result.values[name], result.standard_errors[name])
         # and the errors are small enough to mean something
-        assert np.all(result.standard_errors[name] < 0.01 * np.array(values)), name
+        assert np.all(result.standard_errors[name] < 0.02 * np.maximum(np.array(values), 1.0)), name
     assert abs(result.chi2 / result.dof - 1.0) < Z * math.sqrt(2.0 / result.dof) + 0.02
     document = result_document(result, str(capture_dir), truth)
     assert document["converged"] and document["parameters"]["size"]["unit"] == "m"
@@ -84,13 +68,15 @@ def test_jaxopt_optimum_agrees_with_scipy_least_squares(fitted):
     capture, result = fitted
     scenes = scenes_from_capture(capture)
     layout = result.layout
-    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), "lm", 100)
-    args = (observations(capture), scenes, jnp.asarray(model.light_center(scenes[0].light)), capture.camera,
+    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), "lm", MAX_ITERATIONS)
+    args = (result.observations, scenes, jnp.asarray(model.light_center(scenes[0].light)), capture.camera,
             capture.sensor)
     reference = scipy.optimize.least_squares(
         lambda t: np.asarray(residual(jnp.asarray(t), *args)), result.theta + 0.01,
         jac=lambda t: np.asarray(jacobian(jnp.asarray(t), *args)), method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    np.testing.assert_allclose(result.theta, reference.x, rtol=1e-8)
+    # 1e-8 relative; the light's x and y, about 4e-5 m from 0 with standard errors of about 1e-3 m,
+    # to 1e-10 m absolute (1e-7 standard errors)
+    np.testing.assert_allclose(result.theta, reference.x, rtol=1e-8, atol=1e-10)
 
 
 def test_broken_captures_are_refused(capture_dir, tmp_path):

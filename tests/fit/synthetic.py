@@ -1,0 +1,38 @@
+"""Synthetic captures for the fitting tests, written through data_synth and DNG.
+
+Every fit in tests/fit shares one structure (4 frames of 96 x 64 px, free
+radiance, size, albedo and light position), so its solver compiles once
+per test process.
+"""
+
+from __future__ import annotations
+
+import copy
+
+from data_synth.capture import prepare, write_capture
+from data_synth.plan import plan_from_dict
+from shadowfit.scene_file import scene_from_dict
+
+NX, NY = 96, 64  # px
+PITCH = 4.8e-6  # m
+FREE = ("radiance", "size", "albedo", "position")
+SCENE = {
+    "light": {"shape": "rect", "center": [0.0, 0.0, 1.0], "normal": [0.0, 0.0, -1.0], "u_axis": [1.0, 0.0, 0.0],
+              "size": [0.5, 0.5], "radiance": 100.0},
+    "receiver": {"albedo": 0.8, "patches": [{"center": [0.0, 0.0], "size": [0.2, 0.2], "albedo": 0.95}]},
+}
+PLAN = {
+    "camera": {"position": [0.0, -2.0, 1.2], "look_at": [0.0, 0.2, 0.0], "up": [0.0, 0.0, 1.0],
+               "focal_length_m": 0.75e-3, "sensor_size_m": [NX * PITCH, NY * PITCH], "resolution": [NX, NY]},
+    "exposures_s": [0.001, 0.002, 0.004, 0.008],
+    "hot_pixel_fraction": 0.001,
+}
+
+
+def write(directory, seed=0, scene=None, plan=None):
+    """Synthesise a capture of ``scene`` (default SCENE) with ``plan`` (default PLAN) into ``directory``."""
+    scene_dict = copy.deepcopy(SCENE if scene is None else scene)
+    plan_dict = copy.deepcopy(PLAN if plan is None else plan)
+    built, _ = scene_from_dict(scene_dict)
+    setup = prepare(built, plan_from_dict(plan_dict))
+    return write_capture(directory, setup, seed=seed, plan_data=plan_dict, force=True)

@@ -1,0 +1,118 @@
+"""`shadowfit fit` on synthetic captures: RESULT.json's contents, and bad input refused in one line."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from shadowfit.cli import main
+from tests.fit.synthetic import PLAN, write
+
+FREE = "radiance,size,albedo,position"
+
+
+@pytest.fixture(autouse=True)
+def x64_restored():
+    import jax
+
+    previous = jax.config.read("jax_enable_x64")
+    yield
+    jax.config.update("jax_enable_x64", previous)
+
+
+@pytest.fixture(scope="module")
+def capture_dir(tmp_path_factory):
+    return write(tmp_path_factory.mktemp("cli") / "capture", seed=9)
+
+
+def run(capsys, *argv):
+    status = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def test_fit_writes_result_json(capture_dir, tmp_path, capsys):
+    result = tmp_path / "RESULT.json"
+    status, out, err = run(capsys, "fit", capture_dir, "-o", result, "--free", FREE, "--no-model-selection",
+                           "--truth", capture_dir / "truth.json")
+    assert status == 0, err
+    assert "shadowfit: fit: loading" in err and "fitting radiance, size, albedo, position" in err
+    assert f"wrote {result}: area model, converged" in out
+    document = json.loads(result.read_text())
+    assert document["kind"] == "shadowfit.result" and document["format_version"] == 1
+    assert document["converged"] is True and document["iterations"] > 0
+    assert document["dof"] > 20000 and 0.9 < document["reduced_chi2"] < 1.1
+    for name, unit in (("radiance", "W/(m^2 sr)"), ("size", "m"), ("albedo", "1"), ("position", "m")):
+        entry = document["parameters"][name]
+        assert entry["unit"] == unit and entry["fitted"] is True
+        pulls = np.asarray(entry["pull"])
+        assert np.all(np.abs(pulls) < 4.5), (name, entry)
+    assert document["derived"]["intensity"]["unit"] == "W/sr" and document["derived"]["flux"]["unit"] == "W"
+    assert document["correlation"]["labels"] == ["radiance", "size[0]", "size[1]", "albedo", "position[0]",
+                                                 "position[1]", "position[2]"]
+    assert set(document["timings_s"]) == {"start", "compile_and_solve", "covariance"}
+    assert document["identifiability"] == [] and document["model"] == "area"
+
+
+def _refused(capsys, tmp_path, *argv):
+    output = tmp_path / "out" / "RESULT.json"
+    output.parent.mkdir(exist_ok=True)
+    status, out, err = run(capsys, "fit", *argv, "-o", output, "--free", FREE, "--no-model-selection")
+    assert status == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 or err.count("shadowfit: error:") == 1, err
+    assert not output.exists() and list(output.parent.iterdir()) == []
+    return err.strip().splitlines()[-1]
+
+
+def test_truncated_dng_is_refused(capture_dir, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(capture_dir, broken)
+    frame = broken / "frames" / "frame_002.dng"
+    frame.write_bytes(frame.read_bytes()[:3000])
+    line = _refused(capsys, tmp_path, broken)
+    assert line.startswith("shadowfit: error: frames[2] frames/frame_002.dng: cannot decode the raw file")
+
+
+def test_missing_exposure_is_refused(capture_dir, tmp_path, capsys):
+    import rawpy
+
+    npz = tmp_path / "npz"
+    shutil.copytree(capture_dir, npz)
+    document = json.loads((npz / "capture.json").read_text())
+    for record in document["frames"]:
+        with rawpy.imread(str(npz / record["file"])) as raw:
+            np.savez(npz / (record["file"][:-4] + ".npz"), raw=raw.raw_image.copy())
+        record["file"] = record["file"][:-4] + ".npz"
+    del document["frames"][1]["exposure_time_s"]
+    (npz / "capture.json").write_text(json.dumps(document))
+    line = _refused(capsys, tmp_path, npz)
+    assert "frames[1] frames/frame_001.npz: no exposure time: give frames[1].exposure_time_s" in line
+
+
+def test_every_pixel_clipped_is_refused(tmp_path, capsys):
+    directory = write(tmp_path / "bright", seed=1, plan={**PLAN, "exposures_s": [10.0, 20.0]})
+    line = _refused(capsys, tmp_path, directory)
+    assert "every pixel of every frame is clipped at the white level 16383 DN" in line
+
+
+def test_capture_json_that_disagrees_with_the_frames_is_refused(capture_dir, tmp_path, capsys):
+    wrong = tmp_path / "wrong"
+    shutil.copytree(capture_dir, wrong)
+    document = json.loads((wrong / "capture.json").read_text())
+    document["sensor"]["cfa_pattern"] = "BGGR"
+    (wrong / "capture.json").write_text(json.dumps(document))
+    line = _refused(capsys, tmp_path, wrong)
+    assert "CFA pattern RGGB disagrees with capture.json sensor.cfa_pattern BGGR" in line
+
+
+def test_unknown_free_parameter_and_missing_directory(capture_dir, tmp_path, capsys):
+    output = tmp_path / "RESULT.json"
+    status, out, err = run(capsys, "fit", capture_dir, "-o", output, "--free", "radiance,colour")
+    assert status == 2 and "--free: unknown free parameter 'colour'" in err and not output.exists()
+    status, out, err = run(capsys, "fit", tmp_path / "nowhere", "-o", output)
+    assert status == 2 and "capture directory not found" in err
+    status, out, err = run(capsys, "fit", capture_dir, "-o", tmp_path / "no" / "RESULT.json")
+    assert status == 2 and "output directory" in err and "does not exist" in err

@@ -1,0 +1,146 @@
+"""Synthetic recovery over noise seeds, robustness to the start, hot pixels and clipping, degeneracies.
+
+Every capture goes through data_synth and DNG files and is read back with
+rawpy, as a user's photos would be.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from fit import fit_capture, load_capture
+from fit.analysis import analyse
+from fit.fitter import cramer_rao_bound
+from tests.fit.synthetic import FREE, PLAN, SCENE, write
+
+SEEDS = range(20)
+TRUE = {"radiance": np.array([100.0]), "size": np.array([0.5, 0.5]), "albedo": np.array([0.8]),
+        "position": np.array([0.0, 0.0, 1.0])}
+Z = 4.5  # tolerance in standard errors of the statistic tested
+
+
+@pytest.fixture(scope="module")
+def seeds(tmp_path_factory):
+    """Fits of 20 captures that differ only in their noise seed, and the Cramer-Rao bound."""
+    base = tmp_path_factory.mktemp("seeds")
+    fits = []
+    for seed in SEEDS:
+        capture = load_capture(write(base / f"seed{seed}", seed=seed))
+        fits.append(fit_capture(capture, FREE))
+        if seed == 0:
+            truth = json.loads((base / "seed0" / "truth.json").read_text())
+            bound = cramer_rao_bound(capture, truth, FREE)
+    return fits, bound
+
+
+def test_every_fit_converges(seeds):
+    fits, _ = seeds
+    assert all(f.converged for f in fits)
+    assert max(f.solution.iterations for f in fits) < 50
+
+
+def test_pulls_are_standard_normal(seeds):
+    fits, _ = seeds
+    pulls = {name: np.array([(f.values[name] - TRUE[name]) / f.standard_errors[name] for f in fits])
+             for name in TRUE}
+    count = len(fits)
+    for name, p in pulls.items():  # (seeds, entries) per parameter
+        for k in range(p.shape[1]):
+            assert abs(p[:, k].mean()) < Z / np.sqrt(count), (name, k, p[:, k].mean())
+            assert abs(p[:, k].std(ddof=1) - 1.0) < Z / np.sqrt(2 * (count - 1)), (name, k, p[:, k].std(ddof=1))
+    pooled = np.concatenate([p.ravel() for p in pulls.values()])
+    assert abs(pooled.mean()) < Z / np.sqrt(pooled.size)
+    assert abs(pooled.std(ddof=1) - 1.0) < Z / np.sqrt(2 * (pooled.size - 1))
+
+
+def test_rms_error_within_1_2_of_the_cramer_rao_bound(seeds):
+    fits, bound = seeds
+    ratios = []
+    for name in TRUE:
+        errors = np.array([f.values[name] - TRUE[name] for f in fits])
+        ratio = np.sqrt(np.mean(errors**2, axis=0)) / bound[name]
+        ratios.append(ratio)
+        assert np.all(ratio < 1.2 * (1 + Z / np.sqrt(2 * len(fits)))), (name, ratio)
+    pooled = np.sqrt(np.mean(np.concatenate(ratios) ** 2))  # over 7 entries x 20 seeds
+    assert pooled < 1.2, pooled
+    # The reported errors are the bound (the noise model is exact): within 10 %.
+    for name in TRUE:
+        np.testing.assert_allclose(fits[0].standard_errors[name], bound[name], rtol=0.1)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    directory = write(tmp_path_factory.mktemp("reference") / "capture", seed=5)
+    capture = load_capture(directory)
+    return capture, fit_capture(capture, FREE)
+
+
+def test_starts_off_by_0_3_to_3_reach_the_same_optimum(reference):
+    capture, best = reference
+    rng = np.random.default_rng(11)
+    reached = 0
+    trials = 20
+    for _ in range(trials):
+        factor = np.exp(rng.uniform(np.log(0.3), np.log(3.0), size=4))
+        start = {"radiance": TRUE["radiance"] * factor[0], "size": TRUE["size"] * factor[1],
+                 "albedo": np.clip(TRUE["albedo"] * factor[2], 0.05, 0.95),
+                 "position": TRUE["position"] * np.array([1.0, 1.0, factor[3] ** 0.25])}
+        result = fit_capture(capture, FREE, start=start)
+        same = all(np.all(np.abs(result.values[n] - best.values[n]) < 1e-3 * best.standard_errors[n]) for n in TRUE)
+        reached += bool(result.converged and same)
+    assert reached >= 0.95 * trials, reached
+
+
+def test_hot_pixels_and_clipping_bias_nothing_beyond_one_sigma(reference, tmp_path):
+    capture, masked = reference
+    assert capture.hot.sum() > 0 and capture.clipped.any()
+    clean = load_capture(write(tmp_path / "clean", seed=5, plan={**PLAN, "hot_pixel_fraction": 0.0}))
+    unmasked_clip = dataclasses.replace(clean, clipped=np.zeros_like(clean.clipped))  # clipped values kept
+    unmasked_hot = dataclasses.replace(capture, hot=np.zeros_like(capture.hot))
+    reference_fit = fit_capture(clean, FREE)
+    for name in TRUE:
+        shift = np.abs(masked.values[name] - reference_fit.values[name]) / reference_fit.standard_errors[name]
+        assert np.all(shift < 1.0), (name, shift)
+    # Values predicted near the white level are left out after the first solve, so that even with the
+    # clipping mask switched off the clipped values cannot pull the fit (censoring guard).
+    unclipped = fit_capture(unmasked_clip, FREE)
+    assert unclipped.used == reference_fit.used < int(clean.usable.sum())
+    for name in TRUE:  # the same optimum, up to where the reweighting iterations stop
+        shift = np.abs(unclipped.values[name] - reference_fit.values[name]) / reference_fit.standard_errors[name]
+        assert np.all(shift < 1e-3), (name, shift)
+    # Without the hot-pixel mask the hot pixels stand out in chi^2: the mask is what keeps them out.
+    hot_kept = fit_capture(unmasked_hot, FREE)
+    assert hot_kept.chi2 - masked.chi2 > 10 * np.sqrt(2 * masked.dof), (hot_kept.chi2, masked.chi2)
+
+
+def test_without_a_reference_patch_in_view_the_product_is_fitted(tmp_path):
+    scene = copy.deepcopy(SCENE)
+    scene["receiver"]["patches"][0]["center"] = [6.0, 6.0]  # out of the camera's view
+    directory = write(tmp_path / "capture", seed=2, scene=scene)
+    analysis = analyse(load_capture(directory), ("radiance", "size", "albedo"), select_model=False)
+    assert any(v.kind == "product" for v in analysis.verdicts)
+    product = analysis.combinations["albedo_x_radiance"]
+    assert abs(product["value"] - 80.0) < Z * product["standard_error"], product
+    assert product["standard_error"] < 0.01 * 80.0
+    assert set(analysis.unidentified) == {"albedo", "radiance"} and analysis.fixed == {"albedo": 0.5}
+    assert analysis.result.converged
+
+
+def test_far_field_data_choose_the_point_model_and_recover_the_intensity(tmp_path):
+    size, height = 0.02, 3.0  # m: the light subtends 0.4 degrees
+    scene = copy.deepcopy(SCENE)
+    scene["light"].update(center=[0.0, 0.0, height], size=[size, size], radiance=100.0 * (0.5 / size) ** 2 * 9.0)
+    directory = write(tmp_path / "capture", seed=4, scene=scene)
+    analysis = analyse(load_capture(directory), ("radiance", "size", "albedo"))
+    assert analysis.model == "point", analysis.reason
+    assert "size is not resolved" in analysis.reason
+    intensity = scene["light"]["radiance"] * size * size
+    fitted, error = analysis.result.values["intensity"][0], analysis.result.standard_errors["intensity"][0]
+    assert abs(fitted - intensity) < Z * error, (fitted, intensity, error)
+    assert error < 0.01 * intensity
+    assert [row["model"] for row in analysis.selection] == ["area", "point"]
