@@ -30,10 +30,13 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
-## bench: benchmarks (tables + JSON/PNG in bench/results/): analytic throughput, speed against error
+## bench: benchmarks (tables + JSON/PNG in bench/results/): analytic throughput, speed against
+## error, fit speed (installs the bench extra, optimistix, for the comparison)
 bench: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[test,bench]"
 	$(PY) bench/irradiance_throughput.py
 	$(PY) bench/speed_vs_error.py
+	$(PY) bench/fit_speed.py
 
 clean:
 	rm -rf $(VENV) out bench/results .pytest_cache

@@ -64,7 +64,8 @@ def _row(name, result: FitResult) -> dict:
             "converged": result.converged, "size_relative_error": size_error}
 
 
-def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool = True, progress=None) -> Analysis:
+def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool = True, progress=None,
+            noise_known: bool = True) -> Analysis:
     """Fit a capture, name what it cannot determine, fit what it can, and choose the model.
 
     Args:
@@ -73,19 +74,20 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
         solver: "lm", "gn" or "lbfgsb".
         select_model: also fit the point model where the size is free.
         progress: optional callable(message) for progress lines.
+        noise_known: see :func:`fit.fitter.fit_capture`.
     """
     say = progress or (lambda message: None)
     scenes = scenes_from_capture(capture)
     free = tuple(default_free(scenes[0]) if free is None else free)
     say(f"fitting {', '.join(free)} ({solver}; the first fit of a structure includes compilation)")
-    first = fit_capture(capture, free, solver)
+    first = fit_capture(capture, free, solver, noise_known=noise_known)
     verdicts = first.verdicts
     combinations, unidentified, fixed = {}, (), {}
     area = first
     if any(v.kind == "product" for v in verdicts) and "albedo" in free and "radiance" in free:
         reduced = tuple(n for n in free if n != "albedo")
         say(f"albedo and radiance are degenerate: refitting {', '.join(reduced)} with the albedo fixed at {FIXED_ALBEDO}")
-        area = fit_capture(capture, reduced, solver, albedo=FIXED_ALBEDO)
+        area = fit_capture(capture, reduced, solver, albedo=FIXED_ALBEDO, noise_known=noise_known)
         radiance, error = float(area.values["radiance"][0]), float(area.standard_errors["radiance"][0])
         combinations["albedo_x_radiance"] = {"value": FIXED_ALBEDO * radiance, "standard_error": FIXED_ALBEDO * error,
                                              "unit": "W/(m^2 sr)"}
@@ -97,7 +99,7 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
     if select_model and size_name is not None:
         point_free = ("intensity",) + tuple(n for n in free if n not in ("radiance", size_name))
         say(f"fitting the point model ({', '.join(point_free)}) for model selection")
-        point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"))
+        point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"), noise_known=noise_known)
         rows.append(_row("point", point))
         area_row, point_row = rows
         degenerate = any(v.kind == "intensity" for v in verdicts)

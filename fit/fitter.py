@@ -24,7 +24,8 @@ from render.scene import RectLight
 from shadowfit.scene_file import scene_from_dict
 
 PLACEHOLDER = {"radiance": 1.0, "intensity": 1.0, "albedo": 0.5, "size": [1.0, 1.0], "radius": 1.0}  # start values of unknown fields [SI]
-REWEIGHTINGS = 2  # solves with weights from the previous solve's prediction
+REWEIGHTINGS = 1  # solves with weights from the previous solve's prediction (one suffices: fixed smooth weights
+# give an unbiased estimating equation, whatever small error the prediction they come from has)
 CLIP_GUARD_SIGMA = 4.0  # [1]: pixels predicted within this many sigma of the white level are left out
 SIZE_CANDIDATES = (0.05, 0.1, 0.2, 0.4, 0.8)  # start sizes tried, times the light's distance to the receiver [1]
 _COMPILED: dict = {}
@@ -126,17 +127,21 @@ def observations(capture: Capture) -> model.Observations:
 
 
 def _functions(layout, frame_pose, solver, max_iterations):
-    """(residual, jacobian, solve), jitted, shared by every fit of this structure."""
+    """(residual, jacobian, solve), jitted; residual and Jacobian are shared by every fit of this
+    structure whatever the solver, so they compile once."""
     key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
-           frame_pose, solver, max_iterations)
+           frame_pose)
     if key not in _COMPILED:
         def residual(theta, data, scenes, base_center, camera, sensor):
             return model.whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data)
 
         residual = jax.jit(residual)
         # jacfwd of the jitted residual: the same compiled derivative as jaxopt's own, so it compiles once
-        _COMPILED[key] = (residual, jax.jacfwd(residual), make_solver(residual, solver, max_iterations))
-    return _COMPILED[key]
+        _COMPILED[key] = (residual, jax.jacfwd(residual), {})
+    residual, jacobian, solvers = _COMPILED[key]
+    if (solver, max_iterations) not in solvers:
+        solvers[(solver, max_iterations)] = make_solver(residual, solver, max_iterations)
+    return residual, jacobian, solvers[(solver, max_iterations)]
 
 
 def initial_theta(layout, capture: Capture, scenes, data, residual, base_center) -> np.ndarray:
@@ -212,7 +217,8 @@ def reweighted(capture: Capture, data, residual, theta, args):
 
 
 def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | None = None,
-                max_iterations: int = MAX_ITERATIONS, albedo: float | None = None) -> FitResult:
+                max_iterations: int = MAX_ITERATIONS, albedo: float | None = None,
+                noise_known: bool = True) -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -223,6 +229,9 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         max_iterations: solver iteration limit.
         albedo: where the receiver's albedo is unknown and not free, the
             value to hold it at [1] (default: PLACEHOLDER's 0.5).
+        noise_known: the sensor's gain and read noise in capture.json are
+            calibrated (the covariance is (J^T J)^-1); False scales it by
+            the reduced chi^2, for noise known only up to a factor.
 
     Returns:
         A :class:`FitResult`. ``result.converged`` is False when the solver
@@ -259,8 +268,17 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     result = summarise(layout, solution, np.asarray(jacobian(jnp.asarray(solution.theta), *args), np.float64),
                        int(np.count_nonzero(np.asarray(data.weight))), scenes, base_center, timings)
     result = dataclasses.replace(result, observations=data)
+    if not noise_known:
+        result = scaled_by_reduced_chi2(result)
     timings["covariance"] = time.perf_counter() - clock
     return result
+
+
+def scaled_by_reduced_chi2(result: FitResult) -> FitResult:
+    """The result with its covariance and standard errors scaled by chi^2 / dof (noise level estimated from the fit)."""
+    factor = result.reduced_chi2
+    errors = {name: value * np.sqrt(factor) for name, value in result.standard_errors.items()}
+    return dataclasses.replace(result, covariance_theta=result.covariance_theta * factor, standard_errors=errors)
 
 
 def summarise(layout, solution: Solution, jac: np.ndarray, used: int, scenes, base_center, timings) -> FitResult:

@@ -86,7 +86,7 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
                                        implicit_diff=False, jit=False)
     elif solver == "lbfgsb":
         cost = jax.jit(jax.value_and_grad(lambda theta, *data: 0.5 * jnp.sum(guarded(theta, *data) ** 2)))
-        algorithm = jaxopt.LBFGSB(fun=cost, value_and_grad=True, maxiter=max_iterations * 10, tol=tol,
+        algorithm = jaxopt.LBFGSB(fun=cost, value_and_grad=True, maxiter=max_iterations, tol=tol,
                                   implicit_diff=False, jit=False)
     else:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")

@@ -156,6 +156,9 @@ def _add_fit(commands) -> None:
     fit_parser.add_argument("--truth", metavar="truth.json", help="also report the truth and pulls (estimate - true) / sigma")
     fit_parser.add_argument("--no-model-selection", action="store_true",
                             help="fit only the given model (no point-model comparison)")
+    fit_parser.add_argument("--noise-unknown", action="store_true",
+                            help="the sensor's gain and read noise are known only up to a factor: scale the "
+                            "covariance by the reduced chi^2 (default: capture.json's noise model is calibrated)")
     fit_parser.set_defaults(handler=_fit)
 
 
@@ -320,7 +323,8 @@ def _fit(args) -> int:
     say(f"{len(capture.signal)} frames, {int(capture.usable.sum())} usable pixel values "
         f"({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot pixels)")
     try:
-        analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say)
+        analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say,
+                           noise_known=not args.noise_unknown)
     except ValueError as error:  # a free parameter the scene does not have
         raise _CliError(f"--free: {error}") from None
     document = analysis_document(analysis, str(args.capture), truth)

@@ -100,3 +100,11 @@ def test_broken_captures_are_refused(capture_dir, tmp_path):
         load_capture(disagree)
     with pytest.raises(CaptureError, match="no capture.json"):
         load_capture(tmp_path)
+
+
+def test_noise_scaled_by_reduced_chi2_when_not_known(fitted):
+    capture, result = fitted
+    scaled = fit_capture(capture, FREE, noise_known=False)
+    for name in result.values:
+        np.testing.assert_allclose(scaled.standard_errors[name],
+                                   result.standard_errors[name] * math.sqrt(result.reduced_chi2), rtol=1e-9)

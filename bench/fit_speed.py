@@ -1,0 +1,133 @@
+"""Benchmark: end-to-end fit time and warm solve time, against scipy and optimistix on the same residuals.
+
+A synthetic capture (the example scene of examples/data, a 4-exposure
+bracket, no occluder) is written at the chosen resolution; then, in one run
+on the same machine:
+
+* load: reading the DNGs and building the masks;
+* first fit: start + compile + solve (shadowfit's jaxopt Levenberg-Marquardt);
+* warm fit: the same fit again (compiled), median of --repeats;
+* scipy.optimize.least_squares 'trf' and 'lm' and optimistix's
+  LevenbergMarquardt (if installed) on the same jitted whitened residuals
+  and Jacobian, from the same start, warm, median of --repeats;
+* the largest relative difference of their optimum from shadowfit's.
+
+Prints a table and writes JSON.
+
+    python bench/fit_speed.py [--resolution 512 384] [--repeats 3] [--out bench/results/fit_speed.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # a script at the edge: float64 must be available
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.optimize  # noqa: E402
+
+import data_synth  # noqa: E402
+import fit  # noqa: E402
+from fit import fitter, model  # noqa: E402
+from shadowfit.scene_file import scene_from_dict  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+FREE = ("radiance", "size", "albedo", "position")
+PITCH = 4.8e-6  # m
+FOCAL_PER_PX = 0.75e-3 / 96  # m per px of width: the example plan's field of view at any resolution
+
+
+def capture_at(resolution, directory: Path) -> Path:
+    scene_data = json.loads((ROOT / "examples" / "data" / "scene.json").read_text())
+    plan = json.loads((ROOT / "examples" / "data" / "plan.json").read_text())
+    nx, ny = resolution
+    plan["camera"].update(resolution=[nx, ny], sensor_size_m=[nx * PITCH, ny * PITCH],
+                          focal_length_m=FOCAL_PER_PX * nx)
+    scene, _ = scene_from_dict(scene_data)
+    setup = data_synth.prepare(scene, data_synth.plan_from_dict(plan))
+    return data_synth.write_capture(directory / f"capture_{nx}x{ny}", setup, seed=0, plan_data=plan, force=True)
+
+
+def timed(function, repeats):
+    times, value = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        value = function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), value
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--resolution", nargs=2, type=int, default=[512, 384], metavar=("NX", "NY"))
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "fit_speed.json"))
+    args = parser.parse_args(argv)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        directory = capture_at(tuple(args.resolution), Path(tmp))
+        load_s, capture = timed(lambda: fit.load_capture(directory), 1)
+        start = time.perf_counter()
+        first = fit.fit_capture(capture, FREE)
+        first_s = time.perf_counter() - start
+        warm_s, warm = timed(lambda: fit.fit_capture(capture, FREE), args.repeats)
+
+        scenes = fitter.scenes_from_capture(capture)
+        layout = model.layout_for(FREE, scenes[0])
+        residual, jacobian, _ = fitter._functions(layout, tuple(int(p) for p in capture.pose), "lm",
+                                                  fitter.MAX_ITERATIONS)
+        data = warm.observations  # the final weights of shadowfit's fit: every solver sees the same problem
+        arguments = (data, scenes, jnp.asarray(model.light_center(scenes[0].light)), capture.camera, capture.sensor)
+        theta0 = fitter.initial_theta(layout, capture, scenes, data, residual, arguments[2])
+        r = lambda t: np.asarray(residual(jnp.asarray(t), *arguments))  # noqa: E731
+        j = lambda t: np.asarray(jacobian(jnp.asarray(t), *arguments))  # noqa: E731
+        rows = [("shadowfit (jaxopt LM, 3 solves)", warm_s, warm.theta, warm.solution.iterations)]
+        for method in ("trf", "lm"):
+            seconds, solution = timed(lambda: scipy.optimize.least_squares(
+                r, theta0, jac=j, method=method, xtol=1e-12, ftol=1e-12, gtol=1e-12), args.repeats)
+            rows.append((f"scipy least_squares '{method}'", seconds, solution.x, solution.nfev))
+        try:
+            import optimistix
+
+            solver = optimistix.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
+            fn = lambda t, a: residual(t, *a)  # noqa: E731
+            run = jax.jit(lambda t0, a: optimistix.least_squares(fn, solver, t0, args=a, max_steps=200).value)
+            run(jnp.asarray(theta0), arguments).block_until_ready()  # compile
+            seconds, value = timed(lambda: np.asarray(run(jnp.asarray(theta0), arguments)), args.repeats)
+            rows.append(("optimistix LevenbergMarquardt (jitted)", seconds, value, None))
+        except ImportError:
+            rows.append(("optimistix (not installed)", None, None, None))
+
+    print(f"capture {args.resolution[0]} x {args.resolution[1]} px, {len(capture.signal)} frames, "
+          f"{warm.used} values fitted, {layout.size} parameters; {platform.processor() or platform.machine()}")
+    print(f"load {load_s:.2f} s; first fit (start + compile + solve) {first_s:.1f} s "
+          f"[start {first.timings_s['start']:.2f} s, compile and solve {first.timings_s['compile_and_solve']:.1f} s]")
+    print(f"{'solver':42s} {'warm s':>8s} {'max rel diff':>13s} {'iter/nfev':>9s}")
+    table = []
+    for name, seconds, theta, count in rows:
+        diff = None if theta is None else float(np.max(np.abs(np.asarray(theta) - warm.theta) /
+                                                       np.maximum(np.abs(warm.theta), 1e-3)))
+        shown = "-" if seconds is None else f"{seconds:8.3f}"
+        print(f"{name:42s} {shown:>8s} {('-' if diff is None else f'{diff:.1e}'):>13s} {str(count or '-'):>9s}")
+        table.append({"solver": name, "warm_s": seconds, "max_relative_difference": diff, "iterations": count})
+    result = {"resolution": args.resolution, "frames": len(capture.signal), "values": warm.used,
+              "parameters": layout.size, "load_s": load_s, "first_fit_s": first_s,
+              "first_fit_timings_s": first.timings_s, "warm_fit_s": warm_s, "solvers": table,
+              "machine": platform.platform(), "jax": jax.__version__}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
