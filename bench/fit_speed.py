@@ -90,7 +90,7 @@ def main(argv=None):
         theta0 = fitter.initial_theta(layout, capture, scenes, data, residual, arguments[2])
         r = lambda t: np.asarray(residual(jnp.asarray(t), *arguments))  # noqa: E731
         j = lambda t: np.asarray(jacobian(jnp.asarray(t), *arguments))  # noqa: E731
-        rows = [("shadowfit (jaxopt LM, 3 solves)", warm_s, warm.theta, warm.solution.iterations)]
+        rows = [("shadowfit fit_capture (start scan + 2 LM solves)", warm_s, warm.theta, warm.solution.iterations)]
         for method in ("trf", "lm"):
             seconds, solution = timed(lambda: scipy.optimize.least_squares(
                 r, theta0, jac=j, method=method, xtol=1e-12, ftol=1e-12, gtol=1e-12), args.repeats)
