@@ -285,11 +285,15 @@ def frame_key(seed: int, frame_index: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(seed), frame_index)
 
 
-def render_frames(setup: Setup, seed: int, progress: Progress | None = None):
-    """Yield (frame, mosaic uint16 (ny, nx)) for every frame of the set-up, in order."""
+def render_frames(setup: Setup, seed: int, progress: Progress | None = None, illumination=None):
+    """Yield (frame, mosaic uint16 (ny, nx)) for every frame of the set-up, in order.
+
+    ``illumination``: the set-up's relative illumination map, if the caller has it already.
+    """
     nx, ny = setup.camera.resolution
     channel = jnp.asarray(cfa_channels(setup.plan.sensor.cfa_pattern, (ny, nx)))
-    illumination, _ = illumination_map(setup)
+    if illumination is None:
+        illumination, _ = illumination_map(setup)
     hot_index, hot_offset = hot_pixels(setup, seed)
     white = setup.plan.sensor.white_level_dn
     rate, rate_pose = None, None
@@ -305,12 +309,12 @@ def render_frames(setup: Setup, seed: int, progress: Progress | None = None):
             progress(frame.index + 1, len(setup.frames), frame.file)
 
 
-def dng_metadata(setup: Setup, frame: FramePlan) -> DngMetadata:
-    """The DNG tags of one frame."""
+def dng_metadata(setup: Setup, exposure_time_s: float) -> DngMetadata:
+    """The DNG tags of a frame of the set-up (frames differ only in ``exposure_time_s``)."""
     s = setup.plan.sensor
     return DngMetadata(
         cfa_pattern=s.cfa_pattern, black_level=int(s.black_level_dn), white_level=int(s.white_level_dn),
-        exposure_time_s=frame.exposure_time_s, iso=s.iso,
+        exposure_time_s=exposure_time_s, iso=s.iso,
         color_matrix1=tuple(float(v) for v in spectral.xyz_to_camera_matrix(s.spectral_sensitivities).ravel()),
         as_shot_neutral=tuple(float(v) for v in spectral.as_shot_neutral(np.asarray(setup.sensor.responsivity))),
         make=s.make, model=s.model, unique_camera_model=f"{s.make} {s.model}",
@@ -346,11 +350,13 @@ def write_capture(directory, setup: Setup, seed: int, plan_data: dict | None = N
     os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes it private; give it a normal directory's mode
     try:
         (staging / FRAMES_DIR).mkdir()
-        for frame, mosaic in render_frames(setup, seed, progress):
-            write_dng(str(staging / frame.file), mosaic, dng_metadata(setup, frame))
+        illumination, flat = illumination_map(setup)
+        metadata = dng_metadata(setup, setup.frames[0].exposure_time_s)
+        for frame, mosaic in render_frames(setup, seed, progress, illumination):
+            frame_metadata = dataclasses.replace(metadata, exposure_time_s=frame.exposure_time_s)
+            write_dng(str(staging / frame.file), mosaic, frame_metadata)
             if setup.plan.write_tiff:
                 write_linear_tiff(str(staging / _tiff_name(frame)), mosaic)
-        _, flat = illumination_map(setup)
         if flat is not None:
             np.save(staging / FLAT_FIELD_FILE, flat.astype(np.float32), allow_pickle=False)
         _write_json(staging / CAPTURE_FILE, capture_document(setup, flat is not None))

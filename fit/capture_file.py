@@ -23,9 +23,8 @@ import numpy as np
 import rawpy
 
 from render.bayer import CFA_PATTERNS, cfa_channels
-from render.camera import PinholeCamera, look_at
+from render.camera import PinholeCamera, look_at, pixel_centers
 from render.measurement import relative_illumination
-from render.camera import pixel_centers
 from render.sensor import Sensor
 
 FORMAT_VERSION = 1

@@ -163,7 +163,7 @@ def initial_theta(layout, capture: Capture, scenes, data, residual, base_center)
     size_names = [n for n in ("size", "radius") if n in layout.names]
     candidates = [None] if not size_names else [c * distance for c in SIZE_CANDIDATES]
     emission = "radiance" if "radiance" in layout.names else ("intensity" if "intensity" in layout.names else None)
-    args = (data, scenes, base_center, cameras_of(capture), capture.sensor)
+    args = (data, scenes, base_center, capture.camera, capture.sensor)
     best = None
     for candidate in candidates:
         trial = theta.copy()
@@ -183,10 +183,6 @@ def initial_theta(layout, capture: Capture, scenes, data, residual, base_center)
         if best is None or chi2 < best[0]:
             best = (chi2, trial)
     return best[1]
-
-
-def cameras_of(capture: Capture):
-    return capture.camera
 
 
 def _aspect(light) -> np.ndarray:
@@ -210,10 +206,15 @@ def reweighted(capture: Capture, data, residual, theta, args):
     used = weight > 0
     predicted = np.asarray(data.signal) - np.asarray(residual(jnp.asarray(theta), *args)).reshape(weight.shape) / np.where(
         used, weight, 1.0)
+    return dataclasses.replace(data, weight=jnp.asarray(guarded_weights(capture, predicted, used)))
+
+
+def guarded_weights(capture: Capture, predicted, used) -> np.ndarray:
+    """1 / sigma at the predicted signal where ``used`` and the prediction is more than
+    CLIP_GUARD_SIGMA below the white level; 0 elsewhere."""
     sigma = model.noise_sigma(predicted, capture.sensor)
     headroom = float(capture.sensor.white_level) - float(capture.sensor.black_level) - SATURATION_MARGIN_DN
-    kept = used & (predicted + CLIP_GUARD_SIGMA * sigma < headroom)
-    return dataclasses.replace(data, weight=jnp.asarray(np.where(kept, 1.0 / sigma, 0.0)))
+    return np.where(used & (predicted + CLIP_GUARD_SIGMA * sigma < headroom), 1.0 / sigma, 0.0)
 
 
 def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | None = None,
@@ -343,10 +344,7 @@ def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm") ->
     unit = dataclasses.replace(data, weight=jnp.asarray(capture.usable.reshape(data.signal.shape), jnp.float64))
     expected = np.asarray(data.signal) - np.asarray(residual(theta, unit, scenes, base_center, capture.camera,
                                                              capture.sensor)).reshape(data.signal.shape)
-    sigma = model.noise_sigma(expected, capture.sensor)
-    headroom = float(capture.sensor.white_level) - float(capture.sensor.black_level) - SATURATION_MARGIN_DN
-    kept = capture.usable.reshape(data.signal.shape) & (expected + CLIP_GUARD_SIGMA * sigma < headroom)
-    weight = kept / sigma  # the fitter's own selection (clip_guard), made at the truth
+    weight = guarded_weights(capture, expected, capture.usable.reshape(data.signal.shape))  # the fitter's selection
     weighted = dataclasses.replace(data, weight=jnp.asarray(weight))
     jac = np.asarray(jacobian(theta, weighted, scenes, base_center, capture.camera, capture.sensor), np.float64)
     sigma_theta = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))

@@ -236,8 +236,9 @@ def predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, sen
     """Predicted black-subtracted DN of every fitted pixel and frame, (F, N)."""
     rows = []
     per_pose = {}
+    seen_poses = set(frame_pose)
     for p, scene in enumerate(scenes):
-        if p not in set(frame_pose):
+        if p not in seen_poses:
             continue
         fitted = apply(theta, layout, scene, base_center)
         radiance, _ = pixel_radiance(fitted, camera, data.x, data.y)

@@ -301,6 +301,7 @@ def _fit(args) -> int:
 
     from fit.analysis import analyse
     from fit.capture_file import load_capture
+    from fit.model import UNITS
     from fit.result_file import analysis_document
 
     output = Path(args.output)
@@ -336,18 +337,12 @@ def _fit(args) -> int:
           f"chi2/dof = {result.reduced_chi2:.4g}")
     for name in result.layout.names:
         values = ", ".join(f"{v:.6g} +- {e:.2g}" for v, e in zip(result.values[name], result.standard_errors[name]))
-        print(f"  {name} = {values} {model_units(name)}")
+        print(f"  {name} = {values} {UNITS[name]}")
     for name, entry in analysis.combinations.items():
         print(f"  {name} = {entry['value']:.6g} +- {entry['standard_error']:.2g} {entry['unit']}")
     for verdict in analysis.verdicts:
         print(f"  note: {verdict.message}")
     return 0
-
-
-def model_units(name):
-    from fit.model import UNITS
-
-    return UNITS[name]
 
 
 def _output_paths(args) -> tuple[Path, Path | None]:
