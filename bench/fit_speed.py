@@ -1,20 +1,23 @@
 """Benchmark: end-to-end fit time and warm solve time, against scipy and optimistix on the same residuals.
 
 A synthetic capture (the example scene of examples/data, a 4-exposure
-bracket, no occluder) is written at the chosen resolution; then, in one run
-on the same machine:
+bracket, no occluder) is written at the chosen resolution and loaded with
+the chosen binning (default: 1024 x 1024 px binned 2 x 2, i.e. 4 frames of
+512 x 512 values, the issue's goal); then, in one run on the same machine:
 
-* load: reading the DNGs and building the masks;
+* load: reading the DNGs, building the masks, binning;
 * first fit: start + compile + solve (shadowfit's jaxopt Levenberg-Marquardt);
-* warm fit: the same fit again (compiled), median of --repeats;
+* warm fit: the same fit again (compiled), median of --repeats, in float64
+  and in float32;
 * scipy.optimize.least_squares 'trf' and 'lm' and optimistix's
   LevenbergMarquardt (if installed) on the same jitted whitened residuals
   and Jacobian, from the same start, warm, median of --repeats;
-* the largest relative difference of their optimum from shadowfit's.
+* the largest relative difference of each optimum from shadowfit's float64 one.
 
 Prints a table and writes JSON.
 
-    python bench/fit_speed.py [--resolution 512 384] [--repeats 3] [--out bench/results/fit_speed.json]
+    python bench/fit_speed.py [--resolution 1024 1024] [--binning 2] [--free radiance,size,albedo]
+                              [--repeats 3] [--out bench/results/fit_speed.json]
 """
 
 from __future__ import annotations
@@ -41,7 +44,6 @@ from fit import fitter, model  # noqa: E402
 from shadowfit.scene_file import scene_from_dict  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-FREE = ("radiance", "size", "albedo", "position")
 PITCH = 4.8e-6  # m
 FOCAL_PER_PX = 0.75e-3 / 96  # m per px of width: the example plan's field of view at any resolution
 
@@ -68,29 +70,38 @@ def timed(function, repeats):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--resolution", nargs=2, type=int, default=[512, 384], metavar=("NX", "NY"))
+    parser.add_argument("--resolution", nargs=2, type=int, default=[1024, 1024], metavar=("NX", "NY"))
+    parser.add_argument("--binning", type=int, default=2)
+    parser.add_argument("--free", default="radiance,size,albedo")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "fit_speed.json"))
     args = parser.parse_args(argv)
+    free = tuple(args.free.split(","))
 
     with tempfile.TemporaryDirectory() as tmp:
         directory = capture_at(tuple(args.resolution), Path(tmp))
-        load_s, capture = timed(lambda: fit.load_capture(directory), 1)
+        load_s, capture = timed(lambda: fit.load_capture(directory, binning=args.binning), 1)
         start = time.perf_counter()
-        first = fit.fit_capture(capture, FREE)
+        first = fit.fit_capture(capture, free)
         first_s = time.perf_counter() - start
-        warm_s, warm = timed(lambda: fit.fit_capture(capture, FREE), args.repeats)
+        warm_s, warm = timed(lambda: fit.fit_capture(capture, free), args.repeats)
+        start = time.perf_counter()
+        fit.fit_capture(capture, free, dtype=jnp.float32)
+        first32_s = time.perf_counter() - start
+        warm32_s, warm32 = timed(lambda: fit.fit_capture(capture, free, dtype=jnp.float32), args.repeats)
 
         scenes = fitter.scenes_from_capture(capture)
-        layout = model.layout_for(FREE, scenes[0])
-        residual, jacobian, _ = fitter._functions(layout, tuple(int(p) for p in capture.pose), "lm",
+        layout = model.layout_for(free, scenes[0])
+        residual, jacobian, _ = fitter._functions(layout, tuple(int(p) for p in capture.pose),
+                                                  capture.pixel_mapping, "lm",
                                                   fitter.MAX_ITERATIONS)
         data = warm.observations  # the final weights of shadowfit's fit: every solver sees the same problem
         arguments = (data, scenes, jnp.asarray(model.light_center(scenes[0].light)), capture.camera, capture.sensor)
-        theta0 = fitter.initial_theta(layout, capture, scenes, data, residual, arguments[2])
+        theta0 = fitter.initial_theta(layout, scenes, residual, arguments)
         r = lambda t: np.asarray(residual(jnp.asarray(t), *arguments))  # noqa: E731
         j = lambda t: np.asarray(jacobian(jnp.asarray(t), *arguments))  # noqa: E731
-        rows = [("shadowfit fit_capture (start scan + 2 LM solves)", warm_s, warm.theta, warm.solution.iterations)]
+        rows = [("shadowfit fit_capture (start scan + 2 LM solves)", warm_s, warm.theta, warm.solution.iterations),
+                ("shadowfit fit_capture, float32 model", warm32_s, warm32.theta, warm32.solution.iterations)]
         for method in ("trf", "lm"):
             seconds, solution = timed(lambda: scipy.optimize.least_squares(
                 r, theta0, jac=j, method=method, xtol=1e-12, ftol=1e-12, gtol=1e-12), args.repeats)
@@ -107,10 +118,13 @@ def main(argv=None):
         except ImportError:
             rows.append(("optimistix (not installed)", None, None, None))
 
-    print(f"capture {args.resolution[0]} x {args.resolution[1]} px, {len(capture.signal)} frames, "
-          f"{warm.used} values fitted, {layout.size} parameters; {platform.processor() or platform.machine()}")
+    print(f"capture {args.resolution[0]} x {args.resolution[1]} px binned {args.binning} x {args.binning}: "
+          f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values, "
+          f"{warm.used} fitted, {layout.size} parameters ({', '.join(free)}); "
+          f"{platform.processor() or platform.machine()}")
     print(f"load {load_s:.2f} s; first fit (start + compile + solve) {first_s:.1f} s "
-          f"[start {first.timings_s['start']:.2f} s, compile and solve {first.timings_s['compile_and_solve']:.1f} s]")
+          f"[start {first.timings_s['start']:.2f} s, compile and solve {first.timings_s['compile_and_solve']:.1f} s]; "
+          f"first float32 fit {first32_s:.1f} s")
     print(f"{'solver':42s} {'warm s':>8s} {'max rel diff':>13s} {'iter/nfev':>9s}")
     table = []
     for name, seconds, theta, count in rows:
@@ -119,9 +133,11 @@ def main(argv=None):
         shown = "-" if seconds is None else f"{seconds:8.3f}"
         print(f"{name:42s} {shown:>8s} {('-' if diff is None else f'{diff:.1e}'):>13s} {str(count or '-'):>9s}")
         table.append({"solver": name, "warm_s": seconds, "max_relative_difference": diff, "iterations": count})
-    result = {"resolution": args.resolution, "frames": len(capture.signal), "values": warm.used,
+    result = {"resolution": args.resolution, "binning": args.binning, "free": list(free),
+              "frames": len(capture.signal), "values": warm.used,
               "parameters": layout.size, "load_s": load_s, "first_fit_s": first_s,
-              "first_fit_timings_s": first.timings_s, "warm_fit_s": warm_s, "solvers": table,
+              "first_fit_timings_s": first.timings_s, "warm_fit_s": warm_s, "first_float32_fit_s": first32_s,
+              "warm_float32_fit_s": warm32_s, "solvers": table,
               "machine": platform.platform(), "jax": jax.__version__}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

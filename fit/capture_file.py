@@ -32,6 +32,8 @@ CAPTURE_FILE = "capture.json"
 SATURATION_MARGIN_DN = 2.0  # DN: values within this of the white level count as clipped
 EXPOSURE_RTOL = 1e-4  # [1]: file and capture.json exposure times must agree this well (files hold float32)
 HOT_PIXEL_Z = 8.0  # [1]: a dark-signal intercept this many standard errors above 0 marks a hot pixel
+PIXEL_MAPPINGS = ("camera", "fiducials")
+MIN_FIDUCIALS = 4  # a homography has 8 degrees of freedom, 2 per correspondence
 RAW_SUFFIXES = (".dng", ".nef", ".cr2", ".cr3", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
 
 
@@ -51,12 +53,23 @@ class Capture:
         pose: pose index of each frame, (F,).
         clipped: (F, ny, nx) bool, at or near the white level.
         hot: (ny, nx) bool, hot pixels (masked in every frame).
-        camera: the pinhole camera.
+        camera: the pinhole camera (with pixel_mapping "fiducials" only its
+            intrinsics are known and used, for the cos^4 falloff).
         sensor: the sensor (gain, read noise, levels, responsivity).
-        channel: colour channel of each pixel (0, 1, 2 = R, G, B), (ny, nx).
-        illumination: relative illumination a of each pixel [1], (ny, nx).
+        x_px, y_px: image coordinates of each value [px], (ny, nx): the pixel
+            centres, or the centres of the binned blocks.
+        response: k_c a of each value, summed over its block
+            [e- / (W m^-2 sr^-1 s)]: the mean signal is response * L * t / gain
+            [DN] for the radiance L seen at (x_px, y_px).
+        peak_share: the largest single pixel's share of ``response`` in each
+            block [1] (1 unbinned), for the clipping guard.
         poses: each pose's scene dictionary, unknown fields null.
         unknown: the fields capture.json marks unknown.
+        binning: b, each value the sum of a b x b block of raw pixels (1: none).
+        pixel_mapping: "camera" (rays of the posed camera) or "fiducials"
+            (a homography per pose from the fiducial correspondences).
+        homographies: with "fiducials", each pose's 3 x 3 projective map from
+            pixel (x, y) to receiver-plane (s, t) [m], (P, 3, 3); else None.
     """
 
     directory: Path
@@ -68,19 +81,41 @@ class Capture:
     hot: np.ndarray
     camera: PinholeCamera
     sensor: Sensor
-    channel: np.ndarray
-    illumination: np.ndarray
+    x_px: np.ndarray
+    y_px: np.ndarray
+    response: np.ndarray
+    peak_share: np.ndarray
     poses: tuple
     unknown: tuple
+    binning: int = 1
+    pixel_mapping: str = "camera"
+    homographies: np.ndarray | None = None
 
     @property
     def usable(self) -> np.ndarray:
-        """(F, ny, nx) bool: pixels the fit uses (neither clipped nor hot)."""
+        """(F, ny, nx) bool: values the fit uses (neither clipped nor hot)."""
         return ~self.clipped & ~self.hot[None]
 
+    @property
+    def pixels_per_value(self) -> int:
+        return self.binning**2
 
-def load_capture(directory) -> Capture:
+    def receiver_st(self) -> np.ndarray | None:
+        """With "fiducials", the receiver-plane (s, t) [m] each value sees in each pose,
+        (P, ny, nx, 2); else None."""
+        if self.homographies is None:
+            return None
+        points = np.stack([self.x_px, self.y_px, np.ones_like(self.x_px)], axis=-1)
+        mapped = np.einsum("pij,...j->p...i", self.homographies, points)
+        return mapped[..., :2] / mapped[..., 2:]
+
+
+def load_capture(directory, binning: int = 1) -> Capture:
     """Read and check a capture directory.
+
+    Args:
+        directory: the capture directory (docs/capture.md).
+        binning: 1, or an even b: sum b x b blocks of pixels (:func:`binned`).
 
     Raises:
         CaptureError: a missing or malformed capture.json, a frame that
@@ -123,15 +158,120 @@ def load_capture(directory) -> Capture:
         black_level=jnp.asarray(sensor_doc["black_level_dn"], jnp.float64),
         white_level=jnp.asarray(white, jnp.float64), bit_depth=int(sensor_doc["bit_depth"]),
     )
-    camera = look_at(camera_doc["position_m"], camera_doc["look_at_m"], camera_doc["up"],
-                     camera_doc["focal_length_m"], camera_doc["sensor_size_m"], (nx, ny), dtype=jnp.float64)
+    mapping = camera_doc.get("pixel_mapping", "camera")
+    if mapping not in PIXEL_MAPPINGS:
+        raise CaptureError(f"{CAPTURE_FILE}: camera.pixel_mapping must be one of {', '.join(PIXEL_MAPPINGS)}, "
+                           f"got {mapping!r}")
+    camera = _camera(camera_doc, mapping, (nx, ny))
     hot = hot_pixels(signal, exposure_s, pose, clipped, sensor)
-    return Capture(
+    x, y = (np.asarray(a, np.float64) for a in pixel_centers(camera))
+    response = (np.asarray(sensor.responsivity)[cfa_channels(pattern, (ny, nx))]
+                * _illumination(directory, document, camera))
+    capture = Capture(
         directory=directory, document=document, signal=signal, exposure_s=exposure_s, pose=pose,
-        clipped=clipped, hot=hot, camera=camera, sensor=sensor, channel=cfa_channels(pattern, (ny, nx)),
-        illumination=_illumination(directory, document, camera), poses=tuple(p["scene"] for p in document["poses"]),
-        unknown=tuple(document.get("unknown", ())),
+        clipped=clipped, hot=hot, camera=camera, sensor=sensor, x_px=x, y_px=y, response=response,
+        peak_share=np.ones_like(response), poses=tuple(p["scene"] for p in document["poses"]),
+        unknown=tuple(document.get("unknown", ())), pixel_mapping=mapping,
+        homographies=_fiducial_homographies(document) if mapping == "fiducials" else None,
     )
+    return capture if binning == 1 else binned(capture, binning)
+
+
+def with_scene(capture: Capture, scene: dict) -> Capture:
+    """The capture with its one pose's scene replaced by ``scene`` (a scene dictionary,
+    docs/scene.md; every field known).
+
+    Raises:
+        CaptureError: the capture has more than one pose (each pose's geometry is its own).
+    """
+    if len(capture.poses) != 1:
+        raise CaptureError(f"--scene replaces the scene of a capture with one pose; this one has "
+                           f"{len(capture.poses)} poses (give each in capture.json)")
+    return dataclasses.replace(capture, poses=(scene,), unknown=())
+
+
+def binned(capture: Capture, factor: int) -> Capture:
+    """The capture with each ``factor`` x ``factor`` block of pixels summed into one value.
+
+    Every block holds whole 2 x 2 CFA cells (``factor`` even), so each value
+    mixes the colour channels in the same proportion; its response is the sum
+    of its pixels' k_c a, and the model evaluates the radiance at the
+    block's response-weighted centre (the colour channels' k_c differ, so
+    this is not the geometric centre), where the error is second order in
+    the block size (the radiance's curvature over the block). A block with
+    any clipped or hot pixel is left out; :mod:`fit.binning` finds blocks with
+    an edge inside. Rows and columns beyond the last whole block are dropped.
+
+    Raises:
+        CaptureError: ``factor`` not an even integer >= 2, or larger than the frame.
+    """
+    ny, nx = capture.signal.shape[1:]
+    if capture.binning != 1:
+        raise CaptureError(f"the capture is already binned ({capture.binning} px); bin the unbinned capture")
+    if isinstance(factor, bool) or not isinstance(factor, (int, np.integer)) or factor < 2 or factor % 2:
+        raise CaptureError(f"binning must be 1 or an even whole number of pixels (whole 2 x 2 Bayer cells), "
+                           f"got {factor!r} px")
+    if factor > min(nx, ny):
+        raise CaptureError(f"binning {factor} px is larger than the {nx} x {ny} px frame")
+    by, bx = ny // factor, nx // factor
+
+    def blocks(array):  # (..., ny, nx) -> (..., by, bx, factor * factor)
+        a = np.asarray(array)[..., :by * factor, :bx * factor]
+        a = a.reshape(a.shape[:-2] + (by, factor, bx, factor))
+        return np.moveaxis(a, -3, -2).reshape(a.shape[:-4] + (by, bx, factor * factor))
+
+    response = blocks(capture.response * capture.peak_share)  # single pixels' responses
+    block_response = response.sum(axis=-1)
+    def centroid(coordinate):  # the response-weighted centre: the colour channels' responses differ
+        return (blocks(coordinate) * response).sum(-1) / block_response
+
+    return dataclasses.replace(
+        capture, signal=blocks(capture.signal).sum(-1), clipped=blocks(capture.clipped).any(-1),
+        hot=blocks(capture.hot).any(-1), x_px=centroid(capture.x_px), y_px=centroid(capture.y_px),
+        response=block_response, peak_share=response.max(axis=-1) / block_response,
+        binning=factor)
+
+
+def _camera(camera_doc, mapping, resolution) -> PinholeCamera:
+    """The posed pinhole camera; with fiducials, one with the given intrinsics in a stand-in pose
+    (only its intrinsics are used)."""
+    intrinsics = (camera_doc["focal_length_m"], camera_doc["sensor_size_m"], resolution)
+    if mapping == "fiducials":
+        return look_at([0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], *intrinsics, dtype=jnp.float64)
+    for key in ("position_m", "look_at_m"):
+        if camera_doc.get(key) is None:
+            raise CaptureError(f"{CAPTURE_FILE}: camera.{key} is required with camera.pixel_mapping \"camera\" "
+                               f"(or give fiducials and set camera.pixel_mapping to \"fiducials\")")
+    return look_at(camera_doc["position_m"], camera_doc["look_at_m"], camera_doc.get("up") or [0.0, 0.0, 1.0],
+                   *intrinsics, dtype=jnp.float64)
+
+
+def _fiducial_homographies(document) -> np.ndarray:
+    """Each pose's projective map pixel (x, y) -> receiver (s, t) [m] from its fiducials
+    (pixel_xy -> receiver_st_m), estimated by scikit-image, (P, 3, 3)."""
+    from skimage.transform import ProjectiveTransform  # only captures mapped by fiducials need it
+
+    out = []
+    for p, pose in enumerate(document["poses"]):
+        fiducials = pose.get("fiducials") or []
+        if len(fiducials) < MIN_FIDUCIALS:
+            raise CaptureError(f"{CAPTURE_FILE}: poses[{p}].fiducials has {len(fiducials)} points; "
+                               f"camera.pixel_mapping \"fiducials\" needs at least {MIN_FIDUCIALS} per pose")
+        try:
+            pixel = np.array([f["pixel_xy"] for f in fiducials], np.float64)
+            st = np.array([f["receiver_st_m"] for f in fiducials], np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise CaptureError(f"{CAPTURE_FILE}: poses[{p}].fiducials: each needs pixel_xy [px] and "
+                               f"receiver_st_m [m], two numbers each") from None
+        if pixel.shape != (len(fiducials), 2) or st.shape != pixel.shape or not np.all(np.isfinite(pixel + st)):
+            raise CaptureError(f"{CAPTURE_FILE}: poses[{p}].fiducials: each needs pixel_xy [px] and "
+                               f"receiver_st_m [m], two finite numbers each")
+        transform = ProjectiveTransform.from_estimate(pixel, st)
+        if not transform:
+            raise CaptureError(f"{CAPTURE_FILE}: poses[{p}].fiducials: no projective transform fits them "
+                               f"(three or more on one line?)")
+        out.append(np.asarray(transform.params, np.float64))
+    return np.stack(out)
 
 
 def _document(directory: Path) -> dict:
@@ -224,6 +364,7 @@ def _exposure(record, k, file_exposure) -> float:
 
 
 def _illumination(directory, document, camera) -> np.ndarray:
+    """Relative illumination a [1] of every pixel: cos^4 (from the intrinsics) times the flat field."""
     optics = document["optics"]
     x, y = pixel_centers(camera)
     flat = None

@@ -16,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from fit import model
+from fit.binning import straddling_blocks
 from fit.capture_file import SATURATION_MARGIN_DN, Capture
 from fit.identify import diagnose
 from fit.solvers import MAX_ITERATIONS, Solution, make_solver, solve
-from render.camera import pixel_centers
 from render.scene import RectLight
 from shadowfit.scene_file import scene_from_dict
 
@@ -27,6 +27,7 @@ PLACEHOLDER = {"radiance": 1.0, "intensity": 1.0, "albedo": 0.5, "size": [1.0, 1
 REWEIGHTINGS = 1  # solves with weights from the previous solve's prediction (one suffices: fixed smooth weights
 # give an unbiased estimating equation, whatever small error the prediction they come from has)
 CLIP_GUARD_SIGMA = 4.0  # [1]: pixels predicted within this many sigma of the white level are left out
+START_AGREEMENT_SIGMA = 1e-3  # [standard errors]: a start whose optimum is this close reached the kept one
 SIZE_CANDIDATES = (0.05, 0.1, 0.2, 0.4, 0.8)  # start sizes tried, times the light's distance to the receiver [1]
 _COMPILED: dict = {}
 
@@ -50,6 +51,11 @@ class FitResult:
         used: number of (pixel, frame) values fitted.
         observations: the data and final weights the optimum is for.
         scenes: every pose's fitted scene.
+        starts: the multi-start summary: "count" solves, how many
+            "reached_optimum" (the kept one, within 1e-3 standard errors) and
+            "converged", and each one's "chi2".
+        data: what was fitted: "frames", "values" (frames x values per
+            frame), "used", "binning" [px], "pixel_mapping", "dtype".
         timings_s: seconds for "start", "compile_and_solve" (first solve of this
             structure includes compilation), "covariance".
     """
@@ -69,6 +75,8 @@ class FitResult:
     verdicts: tuple = ()
     used: int = 0
     observations: object = None
+    starts: dict | None = None
+    data: dict | None = None
 
     @property
     def reduced_chi2(self) -> float:
@@ -112,42 +120,61 @@ def scenes_from_capture(capture: Capture, fill: dict | None = None) -> tuple:
     return tuple(scenes)
 
 
-def observations(capture: Capture) -> model.Observations:
-    """Every pixel of every frame as fit data; clipped and hot pixels get weight 0. The weights are
-    the measured values' sigma, for the first solve only (see :func:`reweighted`)."""
-    x, y = pixel_centers(capture.camera)
-    count = x.size
+def fitted_mask(capture: Capture, scenes) -> np.ndarray:
+    """(F, ny, nx) bool: the values a fit uses: neither clipped nor hot, and (binned) no edge
+    inside the block (:func:`fit.binning.straddling_blocks`)."""
+    return capture.usable & ~straddling_blocks(capture, scenes)[capture.pose]
+
+
+def observations(capture: Capture, scenes) -> model.Observations:
+    """Every value (pixel or binned block) of every frame as fit data; those outside
+    :func:`fitted_mask` get weight 0. The weights are the measured values' sigma, for the first
+    solve only (see :func:`reweighted`)."""
+    count = capture.x_px.size
     signal = capture.signal.reshape(len(capture.signal), count)
-    weight = capture.usable.reshape(signal.shape) / model.noise_sigma(signal, capture.sensor)
+    weight = fitted_mask(capture, scenes).reshape(signal.shape) / model.noise_sigma(signal, capture.sensor,
+                                                                                    capture.pixels_per_value)
+    st = capture.receiver_st()
     return model.Observations(
         signal=jnp.asarray(signal), weight=jnp.asarray(weight), exposure=jnp.asarray(capture.exposure_s),
-        x=jnp.asarray(x).ravel(), y=jnp.asarray(y).ravel(), channel=jnp.asarray(capture.channel).ravel(),
-        illumination=jnp.asarray(capture.illumination).ravel(),
+        x=jnp.asarray(capture.x_px).ravel(), y=jnp.asarray(capture.y_px).ravel(),
+        response=jnp.asarray(capture.response).ravel(),
+        receiver_st=jnp.zeros(0) if st is None else jnp.asarray(st.reshape(len(st), count, 2)),
     )
 
 
-def _functions(layout, frame_pose, solver, max_iterations):
+def _functions(layout, frame_pose, mapping, solver, max_iterations):
     """(residual, jacobian, solve), jitted; residual and Jacobian are shared by every fit of this
     structure whatever the solver, so they compile once."""
     key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
-           frame_pose)
+           frame_pose, mapping)
     if key not in _COMPILED:
         def residual(theta, data, scenes, base_center, camera, sensor):
-            return model.whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data)
+            theta = theta.astype(data.signal.dtype)  # the solver's float64 theta in a float32 model
+            return model.whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data,
+                                            mapping)
 
         residual = jax.jit(residual)
         # jacfwd of the jitted residual: the same compiled derivative as jaxopt's own, so it compiles once
         _COMPILED[key] = (residual, jax.jacfwd(residual), {})
     residual, jacobian, solvers = _COMPILED[key]
     if (solver, max_iterations) not in solvers:
-        solvers[(solver, max_iterations)] = make_solver(residual, solver, max_iterations)
+        solvers[(solver, max_iterations)] = make_solver(residual, solver, max_iterations, jacobian_fun=jacobian)
     return residual, jacobian, solvers[(solver, max_iterations)]
 
 
-def initial_theta(layout, capture: Capture, scenes, data, residual, base_center) -> np.ndarray:
+def initial_theta(layout, scenes, residual, args) -> np.ndarray:
     """A closed-form start: for each candidate size (a scan over SIZE_CANDIDATES times the light's
     distance), the emission that best fits linearly (the signal is proportional to it); the
-    candidate with the lowest chi^2 wins."""
+    candidate with the lowest chi^2 wins.
+
+    Args:
+        layout: the free parameters.
+        scenes: every pose's scene (float64).
+        residual: the fit's residual function.
+        args: its data arguments (observations, scenes, base centre, camera, sensor).
+    """
+    data = args[0]
     scene = scenes[0]
     theta = np.zeros(layout.size)
     for name in layout.names:
@@ -157,13 +184,12 @@ def initial_theta(layout, capture: Capture, scenes, data, residual, base_center)
         elif name == "albedo":
             theta[sl] = model.to_theta(name, float(scene.receiver.albedo))
         elif name in ("radiance", "intensity"):
-            theta[sl] = 0.0
+            theta[sl] = 0.0  # unit emission; scaled below
     distance = float(abs(np.dot(np.asarray(model.light_center(scene.light)) - np.asarray(scene.receiver.origin),
                                 np.asarray(scene.receiver.normal))))
     size_names = [n for n in ("size", "radius") if n in layout.names]
     candidates = [None] if not size_names else [c * distance for c in SIZE_CANDIDATES]
     emission = "radiance" if "radiance" in layout.names else ("intensity" if "intensity" in layout.names else None)
-    args = (data, scenes, base_center, capture.camera, capture.sensor)
     best = None
     for candidate in candidates:
         trial = theta.copy()
@@ -171,15 +197,14 @@ def initial_theta(layout, capture: Capture, scenes, data, residual, base_center)
             width = layout.slices[size_names[0]]
             aspect = _aspect(scene.light) if size_names[0] == "size" else np.ones(1)
             trial[width] = np.log(candidate * aspect)
-        if emission is not None:
-            sl = layout.slices[emission]
-            trial[sl] = 0.0
-            r0 = np.asarray(residual(jnp.asarray(trial), *args))  # = w (d - p1) with unit emission
-            weighted_data = np.asarray((data.signal * data.weight).ravel())
-            weighted_model = weighted_data - r0  # = w p1
-            scale = float(weighted_data @ weighted_model / max(weighted_model @ weighted_model, 1e-300))
-            trial[sl] = np.log(max(scale, 1e-300))
-        chi2 = float(np.sum(np.asarray(residual(jnp.asarray(trial), *args)) ** 2))
+        residuals = np.asarray(residual(jnp.asarray(trial), *args), np.float64)
+        if emission is not None:  # the signal is proportional to the emission: its best scale is linear
+            weighted_data = np.asarray((data.signal * data.weight).ravel(), np.float64)
+            weighted_model = weighted_data - residuals  # w p1, with unit emission (its log is 0)
+            scale = max(float(weighted_data @ weighted_model / max(weighted_model @ weighted_model, 1e-300)), 1e-300)
+            trial[layout.slices[emission]] = np.log(scale)
+            residuals = weighted_data - scale * weighted_model
+        chi2 = float(residuals @ residuals)
         if best is None or chi2 < best[0]:
             best = (chi2, trial)
     return best[1]
@@ -210,16 +235,19 @@ def reweighted(capture: Capture, data, residual, theta, args):
 
 
 def guarded_weights(capture: Capture, predicted, used) -> np.ndarray:
-    """1 / sigma at the predicted signal where ``used`` and the prediction is more than
-    CLIP_GUARD_SIGMA below the white level; 0 elsewhere."""
-    sigma = model.noise_sigma(predicted, capture.sensor)
+    """1 / sigma at the predicted signal where ``used`` and the prediction (of a block's brightest
+    pixel, when binned) is more than CLIP_GUARD_SIGMA below the white level; 0 elsewhere."""
+    sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value)
+    peak = predicted * capture.peak_share.ravel()  # the brightest pixel of a binned block
     headroom = float(capture.sensor.white_level) - float(capture.sensor.black_level) - SATURATION_MARGIN_DN
-    return np.where(used & (predicted + CLIP_GUARD_SIGMA * sigma < headroom), 1.0 / sigma, 0.0)
+    return np.where(used & (peak + CLIP_GUARD_SIGMA * model.noise_sigma(peak, capture.sensor) < headroom),
+                    1.0 / sigma, 0.0)
 
 
 def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | None = None,
                 max_iterations: int = MAX_ITERATIONS, albedo: float | None = None,
-                noise_known: bool = True) -> FitResult:
+                noise_known: bool = True, starts: int = 1, seed: int = 0,
+                dtype=jnp.float64) -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -233,46 +261,99 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         noise_known: the sensor's gain and read noise in capture.json are
             calibrated (the covariance is (J^T J)^-1); False scales it by
             the reduced chi^2, for noise known only up to a factor.
+        starts: solves from this many starts: the start, and starts - 1
+            random ones off from it by a factor in [1/3, 3] (log-uniform) per
+            parameter; the lowest chi^2 is kept and ``result.starts`` says
+            how many reached it.
+        seed: the random starts' seed.
+        dtype: float dtype of the model evaluation (jnp.float64 or
+            jnp.float32); the solver's bookkeeping stays float64.
 
     Returns:
         A :class:`FitResult`. ``result.converged`` is False when the solver
         did not reach an optimum; the result is still returned, never hidden.
     """
+    if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) or starts < 1:
+        raise ValueError(f"starts must be a whole number >= 1, got {starts!r}")
     timings = {}
     clock = time.perf_counter()
     scenes = scenes_from_capture(capture, None if albedo is None else {"receiver.albedo": albedo})
     free = default_free(scenes[0]) if free is None else tuple(free)
     layout = model.layout_for(free, scenes[0])
     frame_pose = tuple(int(p) for p in capture.pose)
-    residual, jacobian, compiled = _functions(layout, frame_pose, solver, max_iterations)
-    data = observations(capture)
+    residual, jacobian, compiled = _functions(layout, frame_pose, capture.pixel_mapping, solver, max_iterations)
+    data = observations(capture, scenes)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
-    args = (data, scenes, base_center, capture.camera, capture.sensor)
-    theta0 = initial_theta(layout, capture, scenes, data, residual, base_center)
+    args = cast_floats((data, scenes, base_center, capture.camera, capture.sensor), dtype)
+    theta0 = initial_theta(layout, scenes, residual, args)
     for name, value in (start or {}).items():
         theta0[layout.slices[name]] = model.to_theta(name, value)
     timings["start"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    solution = solve(compiled, residual, jacobian, theta0, args, solver, max_iterations)
+    trials = [solve(compiled, residual, jacobian, theta, args, solver, max_iterations)
+              for theta in [theta0] + random_starts(layout, scenes[0], theta0, starts - 1, seed)]
+    solution = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
     for _ in range(REWEIGHTINGS):
         if not np.all(np.isfinite(solution.theta)):
             break
-        new_data = reweighted(capture, data, residual, solution.theta, args)
+        new_data = reweighted(capture, args[0], residual, solution.theta, args)
         new_args = (new_data,) + args[1:]
         new = solve(compiled, residual, jacobian, solution.theta, new_args, solver, max_iterations)
         if not np.all(np.isfinite(new.theta)):  # diverged (a degenerate model): keep the last finite solve,
             solution = dataclasses.replace(solution, converged=False)  # reported as not converged
             break
-        data, args, solution = new_data, new_args, new
+        args, solution = new_args, new
     timings["compile_and_solve"] = time.perf_counter() - clock
     clock = time.perf_counter()
     result = summarise(layout, solution, np.asarray(jacobian(jnp.asarray(solution.theta), *args), np.float64),
-                       int(np.count_nonzero(np.asarray(data.weight))), scenes, base_center, timings)
-    result = dataclasses.replace(result, observations=data)
+                       int(np.count_nonzero(np.asarray(args[0].weight))), scenes, base_center, timings)
+    used = int(np.count_nonzero(np.asarray(args[0].weight)))
+    summary = {"frames": int(len(capture.signal)), "values": int(np.asarray(args[0].weight).size), "used": used,
+               "binning": int(capture.binning), "pixel_mapping": capture.pixel_mapping,
+               "dtype": str(np.dtype(args[0].signal.dtype))}
+    result = dataclasses.replace(result, observations=args[0], starts=start_agreement(trials, result), data=summary)
     if not noise_known:
         result = scaled_by_reduced_chi2(result)
     timings["covariance"] = time.perf_counter() - clock
     return result
+
+
+def cast_floats(tree, dtype):
+    """Every floating-point leaf of a pytree as ``dtype`` (integers and booleans unchanged)."""
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)
+                        else a, tree)
+
+
+def random_starts(layout, scene, theta0, count: int, seed: int) -> list:
+    """``count`` starts off from ``theta0``: each positive parameter times a factor in [1/3, 3]
+    (log-uniform, one per parameter), the albedo's odds likewise, the light's height over the
+    receiver plane times a factor in [3^-1/4, 3^1/4] (its position), all seeded."""
+    rng = np.random.default_rng(seed)
+    origin, normal = np.asarray(scene.receiver.origin, np.float64), np.asarray(scene.receiver.normal, np.float64)
+    out = []
+    for _ in range(count):
+        theta = np.array(theta0, np.float64)
+        for name in layout.names:
+            sl = layout.slices[name]
+            factor = rng.uniform(-np.log(3.0), np.log(3.0))
+            if model.TRANSFORMS[name] in ("log", "logit"):
+                theta[sl] += factor  # log(value) or log-odds shift = a factor on the value (odds)
+            else:  # position: the light's height over the receiver plane
+                height = float(np.dot(theta[sl] - origin, normal))
+                theta[sl] = theta[sl] + normal * height * (np.exp(0.25 * factor) - 1.0)
+        out.append(theta)
+    return out
+
+
+def start_agreement(trials, result) -> dict:
+    """How many of the multi-start solves reached the kept optimum: within 1e-3 standard errors
+    in every fitted coordinate, and converged."""
+    sigma = np.sqrt(np.diag(result.covariance_theta))
+    best = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
+    same = [bool(t.converged and np.all(np.abs(t.theta - best.theta) <= START_AGREEMENT_SIGMA * sigma))
+            for t in trials]
+    return {"count": len(trials), "reached_optimum": int(sum(same)), "converged": int(sum(t.converged for t in trials)),
+            "chi2": [2.0 * t.cost for t in trials]}
 
 
 def scaled_by_reduced_chi2(result: FitResult) -> FitResult:
@@ -337,14 +418,16 @@ def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm") ->
     """
     scenes = scenes_from_capture(capture)
     layout = model.layout_for(tuple(free), scenes[0])
-    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), solver, MAX_ITERATIONS)
-    data = observations(capture)
+    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), capture.pixel_mapping, solver,
+                                       MAX_ITERATIONS)
+    data = observations(capture, scenes)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
     theta = jnp.asarray(true_theta(layout, truth["scene"]))
-    unit = dataclasses.replace(data, weight=jnp.asarray(capture.usable.reshape(data.signal.shape), jnp.float64))
+    mask = fitted_mask(capture, scenes).reshape(data.signal.shape)
+    unit = dataclasses.replace(data, weight=jnp.asarray(mask, jnp.float64))
     expected = np.asarray(data.signal) - np.asarray(residual(theta, unit, scenes, base_center, capture.camera,
                                                              capture.sensor)).reshape(data.signal.shape)
-    weight = guarded_weights(capture, expected, capture.usable.reshape(data.signal.shape))  # the fitter's selection
+    weight = guarded_weights(capture, expected, mask)  # the fitter's selection
     weighted = dataclasses.replace(data, weight=jnp.asarray(weight))
     jac = np.asarray(jacobian(theta, weighted, scenes, base_center, capture.camera, capture.sensor), np.float64)
     sigma_theta = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))

@@ -24,8 +24,12 @@ distance to the receiver, with radiance I / A, so that its intensity keeps
 the area light's cos(theta_y) emission (a one-sided Lambertian point), which
 an isotropic point light would not.
 
-The residuals are whitened: (measured - predicted) / sigma per pixel and
-frame, sigma^2 the sensor model's variance at the measured value, so that a
+The predicted signal of a value (a pixel, or a binned block) is
+response * L * t / gain [DN]: its k_c a (summed over a block) times the
+radiance L it sees (:func:`seen_radiance`) times the exposure time.
+
+The residuals are whitened: (measured - predicted) / sigma per value and
+frame, sigma^2 the sensor model's variance (the fitter's weights), so that a
 tolerance means the same in float32 and float64 and chi^2 = sum r^2.
 """
 
@@ -38,9 +42,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from render.irradiance import radiance
 from render.measurement import pixel_radiance
 from render.scene import DiskLight, PolygonLight, RectLight, Scene
-from render.sensor import QUANTISATION_VARIANCE, mean_electrons
+from render.sensor import QUANTISATION_VARIANCE
 
 TRANSFORMS = {"radiance": "log", "size": "log", "radius": "log", "intensity": "log", "albedo": "logit",
               "position": "none"}
@@ -207,9 +212,12 @@ class Observations:
         signal: black-subtracted DN, (F, N) over the N fitted pixels.
         weight: 1 / sigma [1/DN] where used, 0 where masked, (F, N).
         exposure: exposure times [s], (F,).
-        x, y: pixel coordinates of the N pixels [px], (N,).
-        channel: their colour channels, (N,).
-        illumination: relative illumination a, (N,).
+        x, y: image coordinates of the N values [px], (N,).
+        response: k_c a of each value [e- / (W m^-2 sr^-1 s)], (N,) (summed
+            over a binned block).
+        receiver_st: with the fiducial mapping, the receiver-plane (s, t) [m]
+            each value sees in each pose, (P, N, 2); with the camera mapping
+            an empty (0,) array.
     """
 
     signal: jax.Array
@@ -217,38 +225,52 @@ class Observations:
     exposure: jax.Array
     x: jax.Array
     y: jax.Array
-    channel: jax.Array
-    illumination: jax.Array
+    response: jax.Array
+    receiver_st: jax.Array
 
 
 jax.tree_util.register_dataclass(Observations, data_fields=[f.name for f in dataclasses.fields(Observations)],
                                  meta_fields=[])
 
 
-def noise_sigma(signal, sensor) -> np.ndarray:
-    """Standard deviation of each measured value [DN] from the sensor model at the measured signal."""
+def noise_sigma(signal, sensor, pixels_per_value: int = 1) -> np.ndarray:
+    """Standard deviation of each value [DN] from the sensor model at ``signal`` [DN]: shot noise of
+    its electrons plus, for each of its ``pixels_per_value`` pixels, read noise and quantisation."""
     electrons = np.maximum(np.asarray(signal), 0.0) * float(sensor.gain)
-    variance = (electrons + float(sensor.read_noise) ** 2) / float(sensor.gain) ** 2 + QUANTISATION_VARIANCE
+    variance = ((electrons + pixels_per_value * float(sensor.read_noise) ** 2) / float(sensor.gain) ** 2
+                + pixels_per_value * QUANTISATION_VARIANCE)
     return np.sqrt(variance)
 
 
-def predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, sensor, data: Observations):
-    """Predicted black-subtracted DN of every fitted pixel and frame, (F, N)."""
-    rows = []
+def seen_radiance(scene: Scene, camera, data: Observations, pose: int, mapping: str):
+    """Radiance [W/(m^2 sr)] each value sees in one pose, (N,).
+
+    "camera": the posed camera's rays (an occluder between the receiver and
+    the camera hides it: 0). "fiducials": the receiver point mapped from the
+    pixel by the pose's homography, L_out = rho / pi E there (the view is
+    taken to be clear: mask pixels an occluder hides).
+    """
+    if mapping == "camera":
+        return pixel_radiance(scene, camera, data.x, data.y)[0]
+    st = data.receiver_st[pose]
+    receiver = scene.receiver
+    points = receiver.origin + st[:, :1] * receiver.u_axis + st[:, 1:] * receiver.v_axis
+    return radiance(scene, points)
+
+
+def predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, data: Observations,
+                     mapping: str = "camera", gain=1.0):
+    """Predicted black-subtracted DN of every fitted value and frame, (F, N): response L t / gain."""
     per_pose = {}
-    seen_poses = set(frame_pose)
-    for p, scene in enumerate(scenes):
-        if p not in seen_poses:
-            continue
-        fitted = apply(theta, layout, scene, base_center)
-        radiance, _ = pixel_radiance(fitted, camera, data.x, data.y)
-        per_pose[p] = mean_electrons(sensor, radiance, 1.0, data.channel, data.illumination) / sensor.gain
-    for f, p in enumerate(frame_pose):
-        rows.append(per_pose[p] * data.exposure[f])
-    return jnp.stack(rows)
+    for p in sorted(set(frame_pose)):
+        fitted = apply(theta, layout, scenes[p], base_center)
+        per_pose[p] = data.response * seen_radiance(fitted, camera, data, p, mapping) / gain
+    return jnp.stack([per_pose[p] * data.exposure[f] for f, p in enumerate(frame_pose)])
 
 
-def whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data: Observations):
-    """(measured - predicted) / sigma, masked pixels 0, flattened (F N,)."""
-    predicted = predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, sensor, data)
+def whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data: Observations,
+                       mapping: str = "camera"):
+    """(measured - predicted) / sigma, masked values 0, flattened (F N,)."""
+    predicted = predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, data, mapping,
+                                 sensor.gain)
     return ((data.signal - predicted) * data.weight).ravel()

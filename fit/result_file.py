@@ -1,8 +1,7 @@
 """RESULT.json: a fit's parameters, uncertainties, derived quantities and diagnostics.
 
-Written atomically by the CLI (``shadowfit fit``); format_version 1. Work in
-progress (issue 5): identifiability verdicts and model selection are not
-written yet.
+Written atomically by the CLI (``shadowfit fit``); format_version 1,
+documented in docs/result.md.
 """
 
 from __future__ import annotations
@@ -74,6 +73,8 @@ def result_document(result: FitResult, capture_directory: str, truth: dict | Non
         "derived": derived_quantities(result),
         "correlation": {"labels": result.layout.labels(), "matrix": result.correlation.tolist()},
         "singular_values": result.singular_values.tolist(),
+        "data": result.data,
+        "multi_start": {k: v for k, v in (result.starts or {}).items()},
         "timings_s": result.timings_s,
     }
 

@@ -29,9 +29,15 @@ SOLVERS = ("lm", "gn", "lbfgsb")
 GRADIENT_TOLERANCE = 1e-6  # [sigma]: |J^T r| at which the solvers stop, whitened units
 INITIAL_DAMPING = 1e-3  # [1]: LM's initial damping, times the largest diagonal entry of J^T J (Madsen-Nielsen tau)
 NONFINITE_PENALTY = 1e6  # [sigma]: a residual that is not finite (a step out of the physical range) counts as this
-STEP_TOLERANCE = 1e-10  # [1]: LM stops when a step changes theta by less than this, relatively
+STEP_TOLERANCE = 1e-5  # [1]: LM stops when a step changes theta by less than this, relatively (the
+# Gauss-Newton polish of solve() then finishes the convergence)
 NEWTON_DECREMENT_TOLERANCE = 1e-6  # [chi^2]: what the remaining Gauss-Newton step may still gain at convergence
+# (1e-3 standard errors from the optimum). A float32 model's rounding (the renderer's 1e-4 of E) moves its
+# optimum by about 1e-2 standard errors, so a float32 fit is converged within that: 1e-4 chi^2.
+FLOAT32_NEWTON_DECREMENT_TOLERANCE = 1e-4
 MAX_ITERATIONS = 100
+MAX_POLISH_STEPS = 3  # Gauss-Newton steps after the solver (see solve())
+POLISHED_DECREMENT = 1e-12  # [chi^2]: until the step left would gain less than this (about rounding)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +64,7 @@ class Solution:
 
 
 def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int = MAX_ITERATIONS,
-                tol: float = GRADIENT_TOLERANCE) -> Callable:
+                tol: float = GRADIENT_TOLERANCE, jacobian_fun: Callable | None = None) -> Callable:
     """``solve(theta0, *data) -> (theta, iterations, error)`` for one residual function.
 
     The iterations run in Python around the jitted residual function and its
@@ -72,6 +78,9 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
             unbounded: the parameters are already unconstrained).
         max_iterations: iteration limit.
         tol: stopping tolerance on the gradient norm [sigma].
+        jacobian_fun: J(theta, *data), the materialized Jacobian (M, P), for
+            Gauss-Newton's products with J^T and J^T J; default jacfwd of
+            ``residual_fun``.
     """
     residual_fun = jax.jit(residual_fun)  # jacfwd of it (jaxopt's and the caller's) compiles once
     guarded = jax.jit(lambda theta, *data: _finite_or_penalty(residual_fun(theta, *data)))
@@ -82,12 +91,13 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
                                               solver="cholesky", materialize_jac=True, implicit_diff=False,
                                               jit=False)
     elif solver == "gn":
-        algorithm = jaxopt.GaussNewton(residual_fun=guarded, maxiter=max_iterations, tol=tol,
-                                       implicit_diff=False, jit=False)
+        algorithm = _DenseGaussNewton(residual_fun=guarded, maxiter=max_iterations, tol=tol,
+                                      implicit_diff=False, jit=False)
+        algorithm.jacobian_fun = jax.jit(jax.jacfwd(residual_fun)) if jacobian_fun is None else jacobian_fun
     elif solver == "lbfgsb":
         cost = jax.jit(jax.value_and_grad(lambda theta, *data: 0.5 * jnp.sum(guarded(theta, *data) ** 2)))
         algorithm = jaxopt.LBFGSB(fun=cost, value_and_grad=True, maxiter=max_iterations, tol=tol,
-                                  implicit_diff=False, jit=False)
+                                  implicit_diff=False, jit=True)
     else:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
 
@@ -102,6 +112,29 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
     return solve
 
 
+class _DenseGaussNewton(jaxopt.GaussNewton):
+    """jaxopt's Gauss-Newton iteration (its loop, conjugate-gradient step and stopping test) with its
+    products J^T r and J^T J v taken with the materialized Jacobian: jaxopt forms each by a fresh
+    jvp and vjp of the residual function, which outside a compiled loop retraces the renderer at
+    every product; with a few parameters and 1e4 to 1e6 residuals one Jacobian per iteration is
+    cheaper. The Jacobian of the last point is kept for the step's products."""
+
+    jacobian_fun = None
+    _last = (None, None)
+
+    def _jacobian(self, params, *args):
+        if self._last[0] is not params:
+            self._last = (params, self.jacobian_fun(params, *args))
+        return self._last[1]
+
+    def _jt_op(self, params, residual, *args, **kwargs):
+        return self._jacobian(params, *args).T @ residual
+
+    def _jtj_op(self, params, vec, *args, **kwargs):
+        jacobian = self._jacobian(params, *args)
+        return jacobian.T @ (jacobian @ vec)
+
+
 def _finite_or_penalty(residuals):
     """Residuals with NaN or infinities replaced by NONFINITE_PENALTY, so that a solver rejects a step
     out of the physical range (exp overflow of a log size) instead of accepting NaN."""
@@ -112,28 +145,50 @@ def solve(compiled: Callable, residual_fun: Callable, jacobian_fun: Callable, th
           max_iterations: int = MAX_ITERATIONS) -> Solution:
     """Run a solver from :func:`make_solver` and report honestly whether it converged.
 
-    Converged means the Gauss-Newton step left at the solver's point would
-    lower chi^2 by less than ``NEWTON_DECREMENT_TOLERANCE``, i.e. the point is
-    within about 1e-3 standard errors of the optimum, whatever the solver's
-    own stopping test said; that step is then taken (when it lowers chi^2),
-    which brings the point to the optimum within rounding.
+    The solver's point is polished by Gauss-Newton steps (at most
+    ``MAX_POLISH_STEPS``, each kept only if it lowers chi^2 or moves theta
+    by less than 1e-3 standard errors (where comparing chi^2 is comparing
+    rounding), until the step
+    left would gain less than ``POLISHED_DECREMENT``; near the optimum they
+    converge quadratically, to rounding). Converged means the
+    Gauss-Newton step left at the returned point would lower chi^2 by less
+    than ``NEWTON_DECREMENT_TOLERANCE``, i.e. the point is within about 1e-3
+    standard errors of the optimum (float32 data:
+    ``FLOAT32_NEWTON_DECREMENT_TOLERANCE``, 1e-2), whatever the solver's own
+    stopping test said. The solver may therefore stop early (``STEP_TOLERANCE``).
     """
+    tolerance = (FLOAT32_NEWTON_DECREMENT_TOLERANCE if jax.tree.leaves(data)[0].dtype == jnp.float32
+                 else NEWTON_DECREMENT_TOLERANCE)
     theta, iterations, _ = compiled(jnp.asarray(theta0), *data)
-    residuals = np.asarray(residual_fun(theta, *data), np.float64)
-    jacobian = np.asarray(jacobian_fun(theta, *data), np.float64)
-    finite = bool(np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian))
-                  and np.all(np.isfinite(np.asarray(theta))))
-    if finite:
+    theta = np.asarray(theta, np.float64)
+    residuals, jacobian = _evaluate(residual_fun, jacobian_fun, theta, data)
+    decrement, gradient, polishes = float("nan"), np.full(len(theta), np.nan), 0
+    while _finite(theta, residuals, jacobian):
         gradient = jacobian.T @ residuals
         step, *_ = np.linalg.lstsq(jacobian, residuals, rcond=None)
         decrement = float(gradient @ step)  # predicted chi^2 decrease of the remaining Gauss-Newton step
-        # One Gauss-Newton step polishes the optimum to rounding (quadratic convergence), kept if it helps.
-        polished = np.asarray(theta, np.float64) - step
-        polished_residuals = np.asarray(residual_fun(jnp.asarray(polished), *data), np.float64)
-        if np.all(np.isfinite(polished_residuals)) and polished_residuals @ polished_residuals <= residuals @ residuals:
-            theta, residuals = polished, polished_residuals
-    else:  # a solver that left the physical range: report it, do not hide it
-        gradient, decrement = np.full(jacobian.shape[1], np.nan), float("nan")
-    return Solution(theta=np.asarray(theta, np.float64), cost=float(0.5 * residuals @ residuals),
-                    iterations=int(iterations), converged=finite and decrement <= NEWTON_DECREMENT_TOLERANCE,
+        if decrement <= POLISHED_DECREMENT or polishes == MAX_POLISH_STEPS:
+            break
+        # A Gauss-Newton step from near the optimum converges quadratically; kept only if it lowers chi^2.
+        polished = theta - step
+        polished_residuals, polished_jacobian = _evaluate(residual_fun, jacobian_fun, polished, data)
+        polishes += 1
+        # Within 1e-3 standard errors the chi^2 comparison is rounding; the Gauss-Newton step is then exact.
+        small = np.all(np.abs(step) <= 1e-3 * np.sqrt(np.diag(np.linalg.pinv(jacobian.T @ jacobian))))
+        if not (_finite(polished, polished_residuals, polished_jacobian)
+                and (small or polished_residuals @ polished_residuals <= residuals @ residuals)):
+            break
+        theta, residuals, jacobian = polished, polished_residuals, polished_jacobian
+    finite = _finite(theta, residuals, jacobian)  # False: a solver that left the physical range, reported
+    return Solution(theta=theta, cost=float(0.5 * residuals @ residuals) if finite else float("nan"),
+                    iterations=int(iterations), converged=finite and decrement <= tolerance,
                     gradient_norm=float(np.linalg.norm(gradient)), solver=solver, newton_decrement=decrement)
+
+
+def _evaluate(residual_fun, jacobian_fun, theta, data):
+    theta = jnp.asarray(theta)
+    return (np.asarray(residual_fun(theta, *data), np.float64), np.asarray(jacobian_fun(theta, *data), np.float64))
+
+
+def _finite(theta, residuals, jacobian) -> bool:
+    return bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian)))

@@ -159,6 +159,19 @@ def _add_fit(commands) -> None:
     fit_parser.add_argument("--noise-unknown", action="store_true",
                             help="the sensor's gain and read noise are known only up to a factor: scale the "
                             "covariance by the reduced chi^2 (default: capture.json's noise model is calibrated)")
+    fit_parser.add_argument("--scene", metavar="SCENE.json",
+                            help="the scene to fit (docs/scene.md), in place of capture.json's; only for a "
+                            "capture with one pose. Its values are the fixed values and the free ones' defaults")
+    fit_parser.add_argument("--binning", type=int, default=1, metavar="B",
+                            help="sum B x B pixel blocks (B even; default 1, no binning): about B^2 times "
+                            "faster, at a bias second order in the block size (docs/result.md)")
+    fit_parser.add_argument("--starts", type=int, default=1, metavar="N",
+                            help="solve from N starts (the closed-form one and N - 1 random ones off by up to "
+                            "3x) and keep the best; RESULT.json says how many reached it (default 1)")
+    fit_parser.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
+    fit_parser.add_argument("--float32", action="store_true",
+                            help="evaluate the model in float32 (faster; converged within 1e-2 standard errors "
+                            "instead of 1e-3)")
     fit_parser.set_defaults(handler=_fit)
 
 
@@ -300,8 +313,9 @@ def _fit(args) -> int:
     import json
 
     from fit.analysis import analyse
-    from fit.capture_file import load_capture
+    from fit.capture_file import load_capture, with_scene
     from fit.model import UNITS
+    from shadowfit.scene_file import scene_to_dict
     from fit.result_file import analysis_document
 
     output = Path(args.output)
@@ -317,15 +331,25 @@ def _fit(args) -> int:
             raise _CliError(f"--truth {args.truth}: cannot read ({error})") from None
         if not isinstance(truth, dict) or truth.get("kind") != "shadowfit.truth":
             raise _CliError(f"--truth {args.truth}: not a truth.json (kind must be \"shadowfit.truth\")")
+    if args.starts < 1:
+        raise _CliError(f"--starts must be >= 1, got {args.starts}")
+    if args.binning != 1 and (args.binning < 2 or args.binning % 2):
+        raise _CliError(f"--binning must be 1 or an even number of pixels (whole 2 x 2 Bayer cells), "
+                        f"got {args.binning} px")
+    scene = None if args.scene is None else scene_to_dict(load_scene(args.scene, jnp.float64)[0])
     free = None if args.free is None else tuple(n.strip() for n in args.free.split(",") if n.strip())
     say = lambda message: print(f"{PROG}: fit: {message}", file=sys.stderr, flush=True)  # noqa: E731
     say(f"loading {args.capture}")
-    capture = load_capture(args.capture)
-    say(f"{len(capture.signal)} frames, {int(capture.usable.sum())} usable pixel values "
-        f"({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot pixels)")
+    capture = load_capture(args.capture, binning=args.binning)
+    if scene is not None:
+        capture = with_scene(capture, scene)
+    say(f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values"
+        f"{f' ({args.binning} x {args.binning} px each)' if args.binning > 1 else ''}, "
+        f"{int(capture.usable.sum())} usable ({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot)")
+    options = {"starts": args.starts, "seed": args.seed, "dtype": jnp.float32 if args.float32 else jnp.float64}
     try:
         analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say,
-                           noise_known=not args.noise_unknown)
+                           noise_known=not args.noise_unknown, **options)
     except ValueError as error:  # a free parameter the scene does not have
         raise _CliError(f"--free: {error}") from None
     document = analysis_document(analysis, str(args.capture), truth)

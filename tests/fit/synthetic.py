@@ -26,6 +26,7 @@ PLAN = {
                "focal_length_m": 0.75e-3, "sensor_size_m": [NX * PITCH, NY * PITCH], "resolution": [NX, NY]},
     "exposures_s": [0.001, 0.002, 0.004, 0.008],
     "hot_pixel_fraction": 0.001,
+    "fiducials_st_m": [[-0.4, -0.3], [0.4, -0.3], [0.4, 0.5], [-0.4, 0.5]],
 }
 
 

@@ -68,12 +68,14 @@ def test_jaxopt_optimum_agrees_with_scipy_least_squares(fitted):
     capture, result = fitted
     scenes = scenes_from_capture(capture)
     layout = result.layout
-    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), "lm", MAX_ITERATIONS)
+    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), capture.pixel_mapping,
+                                       "lm", MAX_ITERATIONS)
     args = (result.observations, scenes, jnp.asarray(model.light_center(scenes[0].light)), capture.camera,
             capture.sensor)
+    # MINPACK's Levenberg-Marquardt converges to 1e-12 standard errors here; 'trf' stops (ftol) 1e-6 away.
     reference = scipy.optimize.least_squares(
         lambda t: np.asarray(residual(jnp.asarray(t), *args)), result.theta + 0.01,
-        jac=lambda t: np.asarray(jacobian(jnp.asarray(t), *args)), method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        jac=lambda t: np.asarray(jacobian(jnp.asarray(t), *args)), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     # 1e-8 relative; the light's x and y, about 4e-5 m from 0 with standard errors of about 1e-3 m,
     # to 1e-10 m absolute (1e-7 standard errors)
     np.testing.assert_allclose(result.theta, reference.x, rtol=1e-8, atol=1e-10)
@@ -108,3 +110,117 @@ def test_noise_scaled_by_reduced_chi2_when_not_known(fitted):
     for name in result.values:
         np.testing.assert_allclose(scaled.standard_errors[name],
                                    result.standard_errors[name] * math.sqrt(result.reduced_chi2), rtol=1e-9)
+
+
+# --- solvers, float32, binning, fiducial mapping -------------------------------------------------
+
+
+def _distance_in_sigma(result, reference):
+    """max |theta - theta_ref| / sigma_theta (the reference's standard errors)."""
+    return float(np.max(np.abs(result.theta - reference.theta) / np.sqrt(np.diag(reference.covariance_theta))))
+
+
+@pytest.mark.parametrize("solver", ["gn", "lbfgsb"])
+def test_gauss_newton_and_lbfgsb_reach_the_levenberg_marquardt_optimum(fitted, solver):
+    capture, result = fitted
+    other = fit_capture(capture, FREE, solver=solver)
+    assert other.converged and other.solution.solver == solver
+    assert _distance_in_sigma(other, result) < 1e-3
+
+
+def test_float32_fit_converges_to_the_float64_optimum(fitted):
+    capture, result = fitted
+    single = fit_capture(capture, FREE, dtype=jnp.float32)
+    assert single.observations.signal.dtype == jnp.float32 and single.data["dtype"] == "float32"
+    assert single.converged and single.solution.newton_decrement < 1e-4
+    assert _distance_in_sigma(single, result) < 0.05
+    for name in FREE:
+        np.testing.assert_allclose(single.standard_errors[name], result.standard_errors[name], rtol=1e-3)
+
+
+def test_binned_capture_sums_blocks_and_keeps_the_model_exact():
+    from fit.capture_file import binned
+
+    rng = np.random.default_rng(0)
+    ny, nx, b = 8, 12, 2
+    response = rng.uniform(1.0, 3.0, (ny, nx))
+    x, y = np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float))
+    hot = np.zeros((ny, nx), bool)
+    hot[3, 5] = True
+    clipped = np.zeros((2, ny, nx), bool)
+    clipped[1, 0, 0] = True
+    fake = _fake_capture(rng.uniform(0, 100, (2, ny, nx)), clipped, hot, x, y, response)
+    out = binned(fake, b)
+    assert out.signal.shape == (2, ny // b, nx // b) and out.binning == b and out.pixels_per_value == 4
+    np.testing.assert_allclose(out.signal[:, 1, 2], fake.signal[:, 2:4, 4:6].sum(axis=(1, 2)))
+    np.testing.assert_allclose(out.response[1, 2], response[2:4, 4:6].sum())
+    np.testing.assert_allclose(out.peak_share[1, 2], response[2:4, 4:6].max() / response[2:4, 4:6].sum())
+    np.testing.assert_allclose(out.x_px[1, 2], (x[2:4, 4:6] * response[2:4, 4:6]).sum() / response[2:4, 4:6].sum())
+    assert out.hot[1, 2] and out.hot.sum() == 1 and out.clipped[1, 0, 0] and out.clipped.sum() == 1
+    # A radiance linear in the image coordinates is exact at the response-weighted centre.
+    linear = lambda u, v: 2.0 + 0.3 * u - 0.1 * v  # noqa: E731
+    np.testing.assert_allclose(out.response * linear(out.x_px, out.y_px),
+                               (response * linear(x, y)).reshape(ny // b, b, nx // b, b).sum(axis=(1, 3)))
+    for factor in (3, 0, 1.5, 16):
+        with pytest.raises(CaptureError, match="binning"):
+            binned(fake, factor)
+    with pytest.raises(CaptureError, match="already binned"):
+        binned(out, 2)
+
+
+def _fake_capture(signal, clipped, hot, x, y, response):
+    from fit.capture_file import Capture
+
+    return Capture(directory=None, document={}, signal=signal, exposure_s=np.ones(len(signal)),
+                   pose=np.zeros(len(signal), int), clipped=clipped, hot=hot, camera=None, sensor=None, x_px=x,
+                   y_px=y, response=response, peak_share=np.ones_like(response), poses=(), unknown=())
+
+
+def test_binned_fit_recovers_the_truth(tmp_path):
+    from fit.binning import straddling_blocks
+    from tests.fit.synthetic import PLAN
+
+    # The same view in 192 x 128 px binned 2 x 2: the same 96 x 64 values per frame as the other fits
+    # (shares their compiled model), each the sum of a Bayer cell.
+    plan = json.loads(json.dumps(PLAN))
+    plan["camera"].update(resolution=[2 * NX, 2 * NY])
+    directory = write(tmp_path / "capture", seed=7, plan=plan)
+    capture = load_capture(directory, binning=2)
+    assert capture.signal.shape[1:] == (NY, NX)
+    edges = straddling_blocks(capture, scenes_from_capture(capture))[0]
+    assert 0 < edges.sum() < 0.05 * edges.size  # the reference patch's border, nothing else
+    result = fit_capture(capture, FREE)
+    assert result.converged and result.data["binning"] == 2
+    assert result.used < int(capture.usable.sum())  # the straddling blocks are left out
+    true = {"radiance": [100.0], "size": [0.5, 0.5], "albedo": [0.8], "position": [0.0, 0.0, 1.0]}
+    for name, values in true.items():
+        pull = (result.values[name] - np.array(values)) / result.standard_errors[name]
+        assert np.all(np.abs(pull) < Z), (name, pull)
+    assert abs(result.chi2 / result.dof - 1.0) < Z * math.sqrt(2.0 / result.dof) + 0.02
+
+
+def test_fiducial_mapping_gives_the_camera_mapping_fit(capture_dir, fitted, tmp_path):
+    capture, result = fitted
+    mapped = tmp_path / "fiducials"
+    shutil.copytree(capture_dir, mapped)
+    document = json.loads((mapped / "capture.json").read_text())
+    document["camera"].update(pixel_mapping="fiducials", position_m=None, look_at_m=None)
+    (mapped / "capture.json").write_text(json.dumps(document))
+    by_fiducials = load_capture(mapped)
+    assert by_fiducials.pixel_mapping == "fiducials" and by_fiducials.homographies.shape == (1, 3, 3)
+    other = fit_capture(by_fiducials, FREE)
+    assert other.converged and other.data["pixel_mapping"] == "fiducials"
+    assert _distance_in_sigma(other, result) < 1e-3
+    # fewer than four fiducials, or the camera mapping without a camera position: refused
+    document["poses"][0]["fiducials"] = document["poses"][0]["fiducials"][:3]
+    (mapped / "capture.json").write_text(json.dumps(document))
+    with pytest.raises(CaptureError, match=r"poses\[0\].fiducials has 3 points; .* needs at least 4"):
+        load_capture(mapped)
+    document["camera"]["pixel_mapping"] = "camera"
+    (mapped / "capture.json").write_text(json.dumps(document))
+    with pytest.raises(CaptureError, match="camera.position_m is required"):
+        load_capture(mapped)
+    document["camera"]["pixel_mapping"] = "lens"
+    (mapped / "capture.json").write_text(json.dumps(document))
+    with pytest.raises(CaptureError, match="camera.pixel_mapping must be one of camera, fiducials, got 'lens'"):
+        load_capture(mapped)

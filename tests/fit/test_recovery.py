@@ -82,18 +82,29 @@ def reference(tmp_path_factory):
 
 def test_starts_off_by_0_3_to_3_reach_the_same_optimum(reference):
     capture, best = reference
-    rng = np.random.default_rng(11)
-    reached = 0
-    trials = 20
-    for _ in range(trials):
-        factor = np.exp(rng.uniform(np.log(0.3), np.log(3.0), size=4))
-        start = {"radiance": TRUE["radiance"] * factor[0], "size": TRUE["size"] * factor[1],
-                 "albedo": np.clip(TRUE["albedo"] * factor[2], 0.05, 0.95),
-                 "position": TRUE["position"] * np.array([1.0, 1.0, factor[3] ** 0.25])}
-        result = fit_capture(capture, FREE, start=start)
-        same = all(np.all(np.abs(result.values[n] - best.values[n]) < 1e-3 * best.standard_errors[n]) for n in TRUE)
-        reached += bool(result.converged and same)
-    assert reached >= 0.95 * trials, reached
+    # Multi-start around the truth: 19 random starts with every parameter off by a factor in [0.3, 3]
+    # (the albedo's odds likewise, the light's height by up to 3^(1/4)), plus the truth itself.
+    result = fit_capture(capture, FREE, start=TRUE, starts=20, seed=11)
+    assert result.starts["count"] == 20
+    assert result.starts["reached_optimum"] >= 0.95 * 20, result.starts
+    # The kept optimum, reweighted, is the single-start fit's.
+    assert result.converged
+    for name in TRUE:
+        np.testing.assert_array_less(np.abs(result.values[name] - best.values[name]), 1e-3 * best.standard_errors[name])
+
+
+def test_random_starts_span_the_stated_factors(reference):
+    capture, best = reference
+    from fit.fitter import random_starts, scenes_from_capture
+
+    scene = scenes_from_capture(capture)[0]
+    starts = np.array(random_starts(best.layout, scene, best.theta, 400, seed=3))
+    radiance = starts[:, best.layout.slices["radiance"]] - best.theta[best.layout.slices["radiance"]]
+    assert np.all(np.abs(radiance) <= np.log(3.0)) and np.ptp(radiance) > 0.9 * 2 * np.log(3.0)
+    height = starts[:, best.layout.slices["position"]][:, 2] / best.theta[best.layout.slices["position"]][2]
+    assert np.all((height >= 3.0**-0.25 - 1e-12) & (height <= 3.0**0.25 + 1e-12))
+    np.testing.assert_allclose(starts[:, best.layout.slices["position"]][:, :2],
+                               np.broadcast_to(best.theta[best.layout.slices["position"]][:2], (400, 2)))
 
 
 def test_hot_pixels_and_clipping_bias_nothing_beyond_one_sigma(reference, tmp_path):

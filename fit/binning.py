@@ -1,0 +1,64 @@
+"""Which binned blocks the centre-point model describes: those without an edge inside.
+
+A binned value is modelled as the radiance at its block's (response-weighted) centre times the
+block's summed response (:func:`fit.capture_file.binned`). That is accurate
+to second order where the radiance is smooth over the block, and wrong by
+a finite amount where the block straddles an edge: a reference patch's
+border (the albedo jumps) or, with the camera mapping, an occluder's
+silhouette (the view is blocked on one side). Such blocks are left out of
+the fit. Soft shadows need no care: the irradiance is continuous.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from render.camera import pixel_to_receiver
+from render.raytrace import visible
+from render.scene import albedo_at, receiver_points
+
+
+def straddling_blocks(capture, scenes) -> np.ndarray:
+    """(P, ny, nx) bool: the binned values, per pose, whose block contains an edge.
+
+    Each of the block's pixel centres is classified by what it sees (which
+    reference patch, or the bare receiver, and whether the line of sight is
+    clear); a block whose pixels disagree straddles an edge. All False for an
+    unbinned capture.
+
+    Args:
+        capture: a :class:`fit.capture_file.Capture`.
+        scenes: every pose's scene (patch geometry and occluders as fitted:
+            neither is a fit parameter).
+    """
+    b = capture.binning
+    shape = capture.x_px.shape
+    if b == 1:
+        return np.zeros((len(scenes),) + shape, bool)
+    rows, columns = np.indices(shape)
+    offsets = np.arange(b)
+    x = (columns * b)[..., None, None] + offsets[None, :]  # (ny, nx, b, b): the block's pixel centres
+    y = (rows * b)[..., None, None] + offsets[:, None]
+    homographies = capture.homographies
+    out = []
+    for p, scene in enumerate(scenes):
+        receiver = scene.receiver
+        count = receiver.patch_albedos.shape[0]
+        labels = dataclasses.replace(receiver, albedo=jnp.asarray(-1.0, receiver.origin.dtype),
+                                     patch_albedos=jnp.arange(count, dtype=receiver.origin.dtype))
+        if homographies is None:
+            _, points, hits = pixel_to_receiver(capture.camera, receiver, jnp.asarray(x), jnp.asarray(y))
+            points = jnp.where(hits[..., None], points, receiver.origin)
+            origin = jnp.broadcast_to(capture.camera.position, points.shape)
+            seen = np.asarray(hits & visible(scene.occluders, origin, points))
+        else:
+            mapped = np.einsum("ij,...j->...i", homographies[p], np.stack([x, y, np.ones_like(x)], axis=-1))
+            st = mapped[..., :2] / mapped[..., 2:]
+            points = receiver_points(receiver, jnp.asarray(st[..., 0]), jnp.asarray(st[..., 1]))
+            seen = np.ones(x.shape, bool)
+        label = np.where(seen, np.asarray(albedo_at(labels, points)), -2.0).reshape(shape + (b * b,))
+        out.append(np.any(label != label[..., :1], axis=-1))
+    return np.stack(out)
