@@ -26,6 +26,7 @@ import argparse
 import json
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -59,6 +60,10 @@ def capture_at(resolution, directory: Path) -> Path:
     return data_synth.write_capture(directory / f"capture_{nx}x{ny}", setup, seed=0, plan_data=plan, force=True)
 
 
+def say(message):
+    print(f"[fit_speed] {message}", file=sys.stderr, flush=True)
+
+
 def timed(function, repeats):
     times, value = [], None
     for _ in range(repeats):
@@ -79,12 +84,17 @@ def main(argv=None):
     free = tuple(args.free.split(","))
 
     with tempfile.TemporaryDirectory() as tmp:
+        say(f"writing a {args.resolution[0]} x {args.resolution[1]} px capture")
         directory = capture_at(tuple(args.resolution), Path(tmp))
+        say("loading")
         load_s, capture = timed(lambda: fit.load_capture(directory, binning=args.binning), 1)
+        say("first fit (compiles)")
         start = time.perf_counter()
         first = fit.fit_capture(capture, free)
         first_s = time.perf_counter() - start
+        say(f"first fit {time.perf_counter() - start:.1f} s; warm fits")
         warm_s, warm = timed(lambda: fit.fit_capture(capture, free), args.repeats)
+        say(f"warm fit {warm_s:.2f} s; float32")
         start = time.perf_counter()
         fit.fit_capture(capture, free, dtype=jnp.float32)
         first32_s = time.perf_counter() - start
@@ -102,6 +112,7 @@ def main(argv=None):
         j = lambda t: np.asarray(jacobian(jnp.asarray(t), *arguments))  # noqa: E731
         rows = [("shadowfit fit_capture (start scan + 2 LM solves)", warm_s, warm.theta, warm.solution.iterations),
                 ("shadowfit fit_capture, float32 model", warm32_s, warm32.theta, warm32.solution.iterations)]
+        say("scipy and optimistix")
         for method in ("trf", "lm"):
             seconds, solution = timed(lambda: scipy.optimize.least_squares(
                 r, theta0, jac=j, method=method, xtol=1e-12, ftol=1e-12, gtol=1e-12), args.repeats)

@@ -88,7 +88,8 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
     if any(v.kind == "product" for v in verdicts) and "albedo" in free and "radiance" in free:
         reduced = tuple(n for n in free if n != "albedo")
         say(f"albedo and radiance are degenerate: refitting {', '.join(reduced)} with the albedo fixed at {FIXED_ALBEDO}")
-        area = fit_capture(capture, reduced, solver, albedo=FIXED_ALBEDO, noise_known=noise_known, **fit_options)
+        area = fit_capture(capture, reduced, solver, albedo=FIXED_ALBEDO, noise_known=noise_known,
+                           **fit_options)
         radiance, error = float(area.values["radiance"][0]), float(area.standard_errors["radiance"][0])
         combinations["albedo_x_radiance"] = {"value": FIXED_ALBEDO * radiance, "standard_error": FIXED_ALBEDO * error,
                                              "unit": "W/(m^2 sr)"}
@@ -100,7 +101,8 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
     if select_model and size_name is not None:
         point_free = ("intensity",) + tuple(n for n in free if n not in ("radiance", size_name))
         say(f"fitting the point model ({', '.join(point_free)}) for model selection")
-        point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"), noise_known=noise_known, **fit_options)
+        point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"), noise_known=noise_known,
+                            **fit_options)
         rows.append(_row("point", point))
         area_row, point_row = rows
         degenerate = any(v.kind == "intensity" for v in verdicts)

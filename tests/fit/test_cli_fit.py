@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from shadowfit.cli import main
-from tests.fit.synthetic import PLAN, write
+from tests.fit.synthetic import NX, NY, PLAN, SCENE, write
 
 FREE = "radiance,size,albedo,position"
 
@@ -36,8 +36,10 @@ def run(capsys, *argv):
 
 def test_fit_writes_result_json(capture_dir, tmp_path, capsys):
     result = tmp_path / "RESULT.json"
+    scene = tmp_path / "scene.json"  # the true scene as a scene file: its values are the fixed ones
+    scene.write_text(json.dumps({"format_version": 1, **SCENE}))
     status, out, err = run(capsys, "fit", capture_dir, "-o", result, "--free", FREE, "--no-model-selection",
-                           "--truth", capture_dir / "truth.json")
+                           "--truth", capture_dir / "truth.json", "--starts", 3, "--scene", scene)
     assert status == 0, err
     assert "shadowfit: fit: loading" in err and "fitting radiance, size, albedo, position" in err
     assert f"wrote {result}: area model, converged" in out
@@ -55,6 +57,30 @@ def test_fit_writes_result_json(capture_dir, tmp_path, capsys):
                                                  "position[1]", "position[2]"]
     assert set(document["timings_s"]) == {"start", "compile_and_solve", "covariance"}
     assert document["identifiability"] == [] and document["model"] == "area"
+    assert document["data"] == {"frames": 4, "values": 4 * NX * NY, "used": document["dof"] + 7, "binning": 1,
+                                "pixel_mapping": "camera", "dtype": "float64"}
+    assert document["multi_start"]["count"] == 3 and document["multi_start"]["reached_optimum"] == 3
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--binning", 3, "--binning must be 1 or an even number of pixels (whole 2 x 2 Bayer cells), got 3 px"),
+    ("--starts", 0, "--starts must be >= 1, got 0"),
+])
+def test_bad_fit_options_are_refused(capture_dir, tmp_path, capsys, option, value, message):
+    line = _refused(capsys, tmp_path, capture_dir, option, value)
+    assert line == f"shadowfit: error: {message}"
+
+
+def test_scene_for_a_capture_with_several_poses_is_refused(capture_dir, tmp_path, capsys):
+    posed = tmp_path / "posed"
+    shutil.copytree(capture_dir, posed)
+    document = json.loads((posed / "capture.json").read_text())
+    document["poses"].append(document["poses"][0])
+    (posed / "capture.json").write_text(json.dumps(document))
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"format_version": 1, **SCENE}))
+    line = _refused(capsys, tmp_path, posed, "--scene", scene)
+    assert "--scene replaces the scene of a capture with one pose; this one has 2 poses" in line
 
 
 def _refused(capsys, tmp_path, *argv):
