@@ -67,10 +67,13 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
                 tol: float = GRADIENT_TOLERANCE, jacobian_fun: Callable | None = None) -> Callable:
     """``solve(theta0, *data) -> (theta, iterations, error)`` for one residual function.
 
-    The iterations run in Python around the jitted residual function and its
-    Jacobian (jaxopt's ``jit=False``): compiling jaxopt's whole loop with the
-    renderer's derivatives inside takes minutes on CPU, while the loop's own
-    work (a P x P solve) is negligible.
+    Levenberg-Marquardt and Gauss-Newton iterate in Python around the jitted
+    residual function and its Jacobian (jaxopt's ``jit=False``): compiling
+    jaxopt's whole loop with the renderer's derivatives inside costs another
+    compilation of them per fit structure, while the loop's own work (a
+    P x P solve) is small. L-BFGS-B is compiled whole (``jit=True``): run
+    eagerly, jaxopt's L-BFGS-B and its line search retrace the cost at every
+    step (measured here: 130 s against 0.3 s warm on a 4-parameter fit).
 
     Args:
         residual_fun: r(theta, *data), whitened residuals (M,).
