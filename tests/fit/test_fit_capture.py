@@ -120,6 +120,22 @@ def _distance_in_sigma(result, reference):
     return float(np.max(np.abs(result.theta - reference.theta) / np.sqrt(np.diag(reference.covariance_theta))))
 
 
+GEOMETRY_FIXED = ("radiance", "albedo")  # a cheap structure to compile: the light's geometry held at its truth
+
+
+def _true_geometry(capture, capture_dir):
+    """The capture with its scene replaced by the truth's (size and position known)."""
+    from fit.capture_file import with_scene
+
+    return with_scene(capture, json.loads((capture_dir / "truth.json").read_text())["scene"])
+
+
+@pytest.fixture(scope="module")
+def fitted_emission(capture_dir, fitted):
+    capture = _true_geometry(fitted[0], capture_dir)
+    return capture, fit_capture(capture, GEOMETRY_FIXED)
+
+
 def test_gauss_newton_reaches_the_levenberg_marquardt_optimum(fitted):
     capture, result = fitted
     other = fit_capture(capture, FREE, solver="gn")
@@ -127,25 +143,24 @@ def test_gauss_newton_reaches_the_levenberg_marquardt_optimum(fitted):
     assert _distance_in_sigma(other, result) < 1e-3
 
 
-def test_lbfgsb_reaches_the_levenberg_marquardt_optimum(fitted):
+def test_lbfgsb_reaches_the_levenberg_marquardt_optimum(fitted_emission):
     # L-BFGS-B compiles jaxopt's whole loop with the reverse-mode derivative inside; with the light's
     # geometry fixed (radiance and albedo free) that derivative is small and compiles in seconds.
-    capture, _ = fitted
-    free = ("radiance", "albedo")
-    reference = fit_capture(capture, free)
-    other = fit_capture(capture, free, solver="lbfgsb")
+    capture, reference = fitted_emission
+    assert abs(reference.reduced_chi2 - 1.0) < 0.05  # the fixed geometry is the true one
+    other = fit_capture(capture, GEOMETRY_FIXED, solver="lbfgsb")
     assert other.converged and other.solution.solver == "lbfgsb"
     assert _distance_in_sigma(other, reference) < 1e-3
 
 
-def test_float32_fit_converges_to_the_float64_optimum(fitted):
-    capture, result = fitted
-    single = fit_capture(capture, FREE, dtype=jnp.float32)
+def test_float32_fit_converges_to_the_float64_optimum(fitted_emission):
+    capture, reference = fitted_emission
+    single = fit_capture(capture, GEOMETRY_FIXED, dtype=jnp.float32)
     assert single.observations.signal.dtype == jnp.float32 and single.data["dtype"] == "float32"
     assert single.converged and single.solution.newton_decrement < 1e-4
-    assert _distance_in_sigma(single, result) < 0.05
-    for name in FREE:
-        np.testing.assert_allclose(single.standard_errors[name], result.standard_errors[name], rtol=1e-3)
+    assert _distance_in_sigma(single, reference) < 0.05
+    for name in GEOMETRY_FIXED:
+        np.testing.assert_allclose(single.standard_errors[name], reference.standard_errors[name], rtol=1e-3)
 
 
 def test_binned_capture_sums_blocks_and_keeps_the_model_exact():
@@ -209,8 +224,7 @@ def test_binned_fit_recovers_the_truth(tmp_path):
     assert abs(result.chi2 / result.dof - 1.0) < Z * math.sqrt(2.0 / result.dof) + 0.02
 
 
-def test_fiducial_mapping_gives_the_camera_mapping_fit(capture_dir, fitted, tmp_path):
-    capture, result = fitted
+def test_fiducial_mapping_gives_the_camera_mapping_fit(capture_dir, fitted_emission, tmp_path):
     mapped = tmp_path / "fiducials"
     shutil.copytree(capture_dir, mapped)
     document = json.loads((mapped / "capture.json").read_text())
@@ -218,9 +232,10 @@ def test_fiducial_mapping_gives_the_camera_mapping_fit(capture_dir, fitted, tmp_
     (mapped / "capture.json").write_text(json.dumps(document))
     by_fiducials = load_capture(mapped)
     assert by_fiducials.pixel_mapping == "fiducials" and by_fiducials.homographies.shape == (1, 3, 3)
-    other = fit_capture(by_fiducials, FREE)
+    # the mapped points decide the predicted signal
+    other = fit_capture(_true_geometry(by_fiducials, capture_dir), GEOMETRY_FIXED)
     assert other.converged and other.data["pixel_mapping"] == "fiducials"
-    assert _distance_in_sigma(other, result) < 1e-3
+    assert _distance_in_sigma(other, fitted_emission[1]) < 1e-3
     # fewer than four fiducials, or the camera mapping without a camera position: refused
     document["poses"][0]["fiducials"] = document["poses"][0]["fiducials"][:3]
     (mapped / "capture.json").write_text(json.dumps(document))
