@@ -31,3 +31,25 @@ def _x64_enabled():
     assert jax.config.jax_enable_x64, "jax_enable_x64 was turned off during the test session"
     yield
     assert jax.config.jax_enable_x64, "jax_enable_x64 was turned off during the test session"
+
+
+# The suite runs in two processes, whole files each (pytest-xdist --dist loadfile), handed out in
+# collection order. A long file collected last runs alone at the end, so the longest files (most of
+# their time is XLA compilation; measured on fresh clones) are collected first.
+LONGEST_FIRST = (
+    "tests/render/test_shadows.py",
+    "tests/fit/test_fit_capture.py",
+    "tests/fit/test_robustness.py",
+    "tests/render/test_gradients.py",
+    "tests/render/test_hard_cases.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    root = Path(__file__).resolve().parent.parent
+
+    def rank(item):
+        path = Path(str(item.fspath)).resolve().relative_to(root).as_posix()
+        return LONGEST_FIRST.index(path) if path in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: the order within a file, and of the other files, is kept
