@@ -220,7 +220,7 @@ def binned(capture: Capture, factor: int) -> Capture:
         a = a.reshape(a.shape[:-2] + (by, factor, bx, factor))
         return np.moveaxis(a, -3, -2).reshape(a.shape[:-4] + (by, bx, factor * factor))
 
-    response = blocks(capture.response * capture.peak_share)  # single pixels' responses
+    response = blocks(capture.response)  # single pixels' responses (the capture is unbinned)
     block_response = response.sum(axis=-1)
     def centroid(coordinate):  # the response-weighted centre: the colour channels' responses differ
         return (blocks(coordinate) * response).sum(-1) / block_response

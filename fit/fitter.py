@@ -292,7 +292,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     clock = time.perf_counter()
     trials = [solve(compiled, residual, jacobian, theta, args, solver, max_iterations)
               for theta in [theta0] + random_starts(layout, scenes[0], theta0, starts - 1, seed)]
-    solution = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
+    solution = best_start = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
     for _ in range(REWEIGHTINGS):
         if not np.all(np.isfinite(solution.theta)):
             break
@@ -307,11 +307,11 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     clock = time.perf_counter()
     result = summarise(layout, solution, np.asarray(jacobian(jnp.asarray(solution.theta), *args), np.float64),
                        int(np.count_nonzero(np.asarray(args[0].weight))), scenes, base_center, timings)
-    used = int(np.count_nonzero(np.asarray(args[0].weight)))
-    summary = {"frames": int(len(capture.signal)), "values": int(np.asarray(args[0].weight).size), "used": used,
-               "binning": int(capture.binning), "pixel_mapping": capture.pixel_mapping,
+    summary = {"frames": int(len(capture.signal)), "values": int(np.asarray(args[0].weight).size),
+               "used": result.used, "binning": int(capture.binning), "pixel_mapping": capture.pixel_mapping,
                "dtype": str(np.dtype(args[0].signal.dtype))}
-    result = dataclasses.replace(result, observations=args[0], starts=start_agreement(trials, result), data=summary)
+    result = dataclasses.replace(result, observations=args[0], starts=start_agreement(trials, best_start, result),
+                                 data=summary)
     if not noise_known:
         result = scaled_by_reduced_chi2(result)
     timings["covariance"] = time.perf_counter() - clock
@@ -345,11 +345,10 @@ def random_starts(layout, scene, theta0, count: int, seed: int) -> list:
     return out
 
 
-def start_agreement(trials, result) -> dict:
-    """How many of the multi-start solves reached the kept optimum: within 1e-3 standard errors
-    in every fitted coordinate, and converged."""
+def start_agreement(trials, best, result) -> dict:
+    """How many of the multi-start solves reached the kept one (``best``): within 1e-3 standard
+    errors (``result``'s) in every fitted coordinate, and converged."""
     sigma = np.sqrt(np.diag(result.covariance_theta))
-    best = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
     same = [bool(t.converged and np.all(np.abs(t.theta - best.theta) <= START_AGREEMENT_SIGMA * sigma))
             for t in trials]
     return {"count": len(trials), "reached_optimum": int(sum(same)), "converged": int(sum(t.converged for t in trials)),
@@ -423,7 +422,7 @@ def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm") ->
     data = observations(capture, scenes)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
     theta = jnp.asarray(true_theta(layout, truth["scene"]))
-    mask = fitted_mask(capture, scenes).reshape(data.signal.shape)
+    mask = np.asarray(data.weight) > 0  # fitted_mask, as observations() applied it
     unit = dataclasses.replace(data, weight=jnp.asarray(mask, jnp.float64))
     expected = np.asarray(data.signal) - np.asarray(residual(theta, unit, scenes, base_center, capture.camera,
                                                              capture.sensor)).reshape(data.signal.shape)

@@ -74,7 +74,7 @@ def result_document(result: FitResult, capture_directory: str, truth: dict | Non
         "correlation": {"labels": result.layout.labels(), "matrix": result.correlation.tolist()},
         "singular_values": result.singular_values.tolist(),
         "data": result.data,
-        "multi_start": {k: v for k, v in (result.starts or {}).items()},
+        "multi_start": result.starts or {},
         "timings_s": result.timings_s,
     }
 
