@@ -85,20 +85,33 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
             Gauss-Newton's products with J^T and J^T J; default jacfwd of
             ``residual_fun``.
     """
-    residual_fun = jax.jit(residual_fun)  # jacfwd of it (jaxopt's and the caller's) compiles once
-    guarded = jax.jit(lambda theta, *data: _finite_or_penalty(residual_fun(theta, *data)))
+    if jacobian_fun is None:
+        jacobian_fun = jax.jit(jax.jacfwd(residual_fun))
+
+    # The eager solvers call the caller's compiled residual and Jacobian and guard their values
+    # outside them: wrapping them in a new jitted function (or letting jaxopt take jacfwd of one)
+    # would compile the renderer and its derivative once more per fit structure (measured: 4
+    # compilations of 5 to 13 s each instead of 2 on a 4-parameter fit with an occluder).
+    def guarded(theta, *data):
+        return _finite_or_penalty(residual_fun(theta, *data))
+
+    def guarded_jacobian(theta, *data):
+        jacobian = jacobian_fun(theta, *data)
+        return jnp.where(jnp.isfinite(jacobian), jacobian, 0.0)
+
     if solver == "lm":
-        algorithm = jaxopt.LevenbergMarquardt(residual_fun=guarded, maxiter=max_iterations, tol=tol,
+        algorithm = _LevenbergMarquardt(residual_fun=guarded, maxiter=max_iterations, tol=tol,
                                               damping_parameter=INITIAL_DAMPING,
                                               stop_criterion="madsen-nielsen", xtol=STEP_TOLERANCE, gtol=tol,
-                                              solver="cholesky", materialize_jac=True, implicit_diff=False,
-                                              jit=False)
+                                         solver="cholesky", materialize_jac=True, jac_fun=guarded_jacobian,
+                                              implicit_diff=False, jit=False)
     elif solver == "gn":
         algorithm = _DenseGaussNewton(residual_fun=guarded, maxiter=max_iterations, tol=tol,
                                       implicit_diff=False, jit=False)
-        algorithm.jacobian_fun = jax.jit(jax.jacfwd(residual_fun)) if jacobian_fun is None else jacobian_fun
+        algorithm.jacobian_fun = guarded_jacobian
     elif solver == "lbfgsb":
-        cost = jax.jit(jax.value_and_grad(lambda theta, *data: 0.5 * jnp.sum(guarded(theta, *data) ** 2)))
+        cost = jax.jit(jax.value_and_grad(
+            lambda theta, *data: 0.5 * jnp.sum(_finite_or_penalty(residual_fun(theta, *data)) ** 2)))
         algorithm = jaxopt.LBFGSB(fun=cost, value_and_grad=True, maxiter=max_iterations, tol=tol,
                                   implicit_diff=False, jit=True)
     else:
@@ -113,6 +126,16 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
         return params, state.iter_num, state.error
 
     return solve
+
+
+class _LevenbergMarquardt(jaxopt.LevenbergMarquardt):
+    """jaxopt's Levenberg-Marquardt using the given ``jac_fun`` with ``materialize_jac=True``: jaxopt
+    0.8.5 sets its internal Jacobian only with ``materialize_jac=False`` and otherwise fails."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.materialize_jac and self.jac_fun is not None:
+            self._jac_fun = self.jac_fun
 
 
 class _DenseGaussNewton(jaxopt.GaussNewton):
