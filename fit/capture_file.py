@@ -23,7 +23,7 @@ import numpy as np
 import rawpy
 
 from render.bayer import CFA_PATTERNS, cfa_channels
-from render.camera import PinholeCamera, look_at, pixel_centers
+from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiver
 from render.measurement import relative_illumination
 from render.sensor import Sensor
 
@@ -188,6 +188,47 @@ def with_scene(capture: Capture, scene: dict) -> Capture:
         raise CaptureError(f"--scene replaces the scene of a capture with one pose; this one has "
                            f"{len(capture.poses)} poses (give each in capture.json)")
     return dataclasses.replace(capture, poses=(scene,), unknown=())
+
+
+def select_poses(capture: Capture, poses) -> Capture:
+    """The capture with only the frames of the given poses, the poses renumbered in the given order.
+
+    The hot-pixel mask stays the one found from every frame.
+
+    Raises:
+        CaptureError: an index that is not a pose of the capture, or a pose without frames.
+    """
+    poses = [int(p) for p in poses]
+    count = len(capture.poses)
+    for p in poses:
+        if not 0 <= p < count:
+            raise CaptureError(f"pose {p} is not in the capture (poses 0 to {count - 1})")
+    if len(set(poses)) != len(poses):
+        raise CaptureError(f"poses {poses}: each pose at most once")
+    keep = np.flatnonzero(np.isin(capture.pose, poses))
+    empty = [p for p in poses if not np.any(capture.pose == p)]
+    if empty:
+        raise CaptureError(f"pose {empty[0]} has no frames")
+    renumber = {p: k for k, p in enumerate(poses)}
+    return dataclasses.replace(
+        capture, signal=capture.signal[keep], exposure_s=capture.exposure_s[keep],
+        pose=np.array([renumber[int(p)] for p in capture.pose[keep]]), clipped=capture.clipped[keep],
+        poses=tuple(capture.poses[p] for p in poses),
+        homographies=None if capture.homographies is None else capture.homographies[poses])
+
+
+def receiver_coordinates(capture: Capture, scenes) -> np.ndarray:
+    """The receiver-plane (s, t) [m] each value sees in each pose, (P, ny, nx, 2), NaN where its ray
+    misses the receiver plane; from the homographies ("fiducials") or the posed camera's rays
+    ("camera") to each pose's receiver (``scenes``: each pose's :class:`render.scene.Scene`)."""
+    if capture.homographies is not None:
+        return capture.receiver_st()
+    out = []
+    for scene in scenes:
+        st, _, hits = pixel_to_receiver(capture.camera, scene.receiver, jnp.asarray(capture.x_px),
+                                        jnp.asarray(capture.y_px))
+        out.append(np.where(np.asarray(hits)[..., None], np.asarray(st, np.float64), np.nan))
+    return np.stack(out)
 
 
 def binned(capture: Capture, factor: int) -> Capture:

@@ -318,6 +318,27 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     return result
 
 
+def predicted_values(capture: Capture, result: FitResult, albedo: float | None = None) -> np.ndarray:
+    """The fitted model's black-subtracted DN of every value and frame, masked ones too, (F, ny, nx).
+
+    Evaluated with the fit's own compiled residual function (no new compilation).
+
+    Args:
+        capture: the capture the result was fitted to.
+        result: from :func:`fit_capture`.
+        albedo: the albedo the fit held fixed (``fit_capture``'s ``albedo``), if any.
+    """
+    scenes = scenes_from_capture(capture, None if albedo is None else {"receiver.albedo": albedo})
+    residual, _, _ = _functions(result.layout, tuple(int(p) for p in capture.pose), capture.pixel_mapping,
+                                result.solution.solver, MAX_ITERATIONS)
+    data = result.observations
+    unit = dataclasses.replace(data, weight=jnp.ones_like(data.weight))  # residual = measured - predicted
+    base_center = jnp.asarray(model.light_center(scenes[0].light))
+    args = cast_floats((unit, scenes, base_center, capture.camera, capture.sensor), data.signal.dtype)
+    difference = np.asarray(residual(jnp.asarray(result.theta), *args), np.float64).reshape(data.signal.shape)
+    return (np.asarray(data.signal, np.float64) - difference).reshape(capture.signal.shape)
+
+
 def cast_floats(tree, dtype):
     """Every floating-point leaf of a pytree as ``dtype`` (integers and booleans unchanged)."""
     return jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)

@@ -51,7 +51,7 @@ def result_document(result: FitResult, capture_directory: str, truth: dict | Non
         entry = {"value": value.tolist(), "standard_error": error.tolist(), "unit": model.UNITS[name],
                  "fitted": True, "transform": model.TRANSFORMS[name]}
         if truth is not None:
-            true = _true_value(name, truth)
+            true = true_value(name, truth)
             if true is not None:
                 entry["true"] = true
                 entry["pull"] = ((value - np.asarray(true)) / error).tolist()
@@ -79,7 +79,8 @@ def result_document(result: FitResult, capture_directory: str, truth: dict | Non
     }
 
 
-def _true_value(name, truth):
+def true_value(name, truth):
+    """The true value of a fitted parameter from a parsed truth.json (None where it has none)."""
     scene = truth["scene"]
     if name == "radiance":
         return scene["light"].get("radiance")
@@ -126,6 +127,40 @@ def analysis_document(analysis, capture_directory: str, truth: dict | None = Non
     if provenance is not None:
         document["provenance"] = provenance
     return json_safe(document)
+
+
+def display_frame(capture, used) -> int:
+    """The frame the report shows: the one with the most fitted signal (sum of used values' DN)."""
+    totals = [float(np.sum(np.where(used[f], capture.signal[f], 0.0))) for f in range(len(capture.signal))]
+    return int(np.argmax(totals))
+
+
+def images_arrays(capture, analysis) -> tuple[dict, dict]:
+    """The images sidecar of a fit (docs/report.md): one display frame's measured and predicted DN,
+    noise, mask, DN per unit radiance and receiver coordinates, and every used value's whitened
+    residual. Returns (the RESULT.json ``images`` entry without ``file``, name -> array)."""
+    from fit.capture_file import receiver_coordinates
+    from fit.fitter import predicted_values, scenes_from_capture
+
+    result = analysis.result
+    predicted = predicted_values(capture, result, analysis.fixed.get("albedo"))
+    used = (np.asarray(result.observations.weight) > 0).reshape(capture.signal.shape)
+    sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value)
+    frame = display_frame(capture, used)
+    pose = int(capture.pose[frame])
+    exposure = float(capture.exposure_s[frame])
+    st = receiver_coordinates(capture, scenes_from_capture(capture))[pose]
+    whitened = ((capture.signal - predicted) / sigma)[used]
+    arrays = {
+        "measured_dn": capture.signal[frame].astype(np.float32),
+        "predicted_dn": predicted[frame].astype(np.float32),
+        "sigma_dn": sigma[frame].astype(np.float32),
+        "used": used[frame],
+        "dn_per_radiance": (capture.response * exposure / float(capture.sensor.gain)).astype(np.float32),
+        "receiver_st_m": st.astype(np.float32),
+        "whitened_residuals": whitened.astype(np.float32),
+    }
+    return {"frame": frame, "exposure_s": exposure, "pose": pose}, arrays
 
 
 def json_safe(value):

@@ -60,6 +60,39 @@ def test_fit_writes_result_json(capture_dir, tmp_path, capsys):
     assert document["data"] == {"frames": 4, "values": 4 * NX * NY, "used": document["dof"] + 7, "binning": 1,
                                 "pixel_mapping": "camera", "dtype": "float64"}
     assert document["multi_start"]["count"] == 3 and document["multi_start"]["reached_optimum"] == 3
+    assert document["provenance"]["command_line"][1:3] == ["fit", str(capture_dir)]
+    assert document["provenance"]["versions"]["jax"] and document["provenance"]["seed"] == 0
+    _check_images(document, result)
+
+
+def _check_images(document, result):
+    """The images sidecar: one display frame's arrays, consistent with RESULT.json."""
+    images = document["images"]
+    assert images["file"] == "RESULT.npz" and 0 <= images["frame"] < document["data"]["frames"]
+    with np.load(result.with_suffix(".npz")) as arrays:
+        for name in ("measured_dn", "predicted_dn", "sigma_dn", "used", "dn_per_radiance"):
+            assert arrays[name].shape == (NY, NX), name
+        assert arrays["receiver_st_m"].shape == (NY, NX, 2)
+        used = arrays["used"]
+        residuals = arrays["whitened_residuals"]
+        assert residuals.shape == (document["data"]["used"],)
+        # the fit's whitened residuals: chi^2 is their sum of squares (up to float32 storage)
+        assert float(np.sum(residuals.astype(np.float64) ** 2)) == pytest.approx(document["chi2"], rel=1e-3)
+        frame = (arrays["measured_dn"][used] - arrays["predicted_dn"][used]) / arrays["sigma_dn"][used]
+        assert abs(frame.mean()) < 0.1 and 0.9 < frame.std() < 1.1
+        # the prediction is complete: masked values too
+        assert np.all(np.isfinite(arrays["predicted_dn"])) and np.all(arrays["predicted_dn"] > 0)
+
+
+def test_fit_of_chosen_poses(capture_dir, tmp_path, capsys):
+    result = tmp_path / "RESULT.json"
+    status, out, err = run(capsys, "fit", capture_dir, "-o", result, "--poses", "base", "--free", FREE,
+                           "--no-model-selection")
+    assert status == 0, err
+    assert json.loads(result.read_text())["data"]["frames"] == 4
+    status, _, err = run(capsys, "fit", capture_dir, "-o", tmp_path / "R2.json", "--poses", "1")
+    assert status == 2 and err.strip().splitlines()[-1] == "shadowfit: error: pose 1 is not in the capture (poses 0 to 0)"
+    assert not (tmp_path / "R2.json").exists() and not (tmp_path / "R2.npz").exists()
 
 
 @pytest.mark.parametrize("option, value, message", [
