@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo test test-fast bench clean
+.PHONY: demo test test-fast bench clean chromium
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,21 +13,34 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-## demo: render the embedded default scene to out/demo/ (arrays and a PNG) and
-## write the default synthetic capture (DNG frames, capture.json, truth.json)
+## chromium: the headless browser that the report tests drive (tests/browser.py), Debian's
+## chromium package; installed with apt-get when none is found and make runs as root, else a
+## line says how to install it (those tests then fail, naming the command)
+CHROMIUM_INSTALL = apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium
+chromium:
+	@if [ -n "$$SHADOWFIT_CHROMIUM" ] || command -v chromium >/dev/null || command -v chromium-browser >/dev/null || command -v google-chrome >/dev/null; then \
+		:; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		echo "chromium is missing; installing it: $(CHROMIUM_INSTALL)"; \
+		$(CHROMIUM_INSTALL); \
+	else \
+		echo "chromium is missing: the browser tests will fail; install it as root with: $(CHROMIUM_INSTALL)"; \
+	fi
+
+## demo: the whole path on the embedded default (shadowfit demo): synthesise the default scene as
+## DNG frames, fit, check the inverse-square and cosine laws, write the calibration report;
+## everything in out/demo/, the report at out/demo/report/report.html
 demo: $(STAMP)
-	mkdir -p out/demo
-	$(VENV)/bin/shadowfit render --default -o out/demo/render.npz --png out/demo/radiance.png
-	$(VENV)/bin/shadowfit synth --default -o out/demo/capture --force
+	$(VENV)/bin/shadowfit demo -o out/demo --force
 
 ## test: the whole test suite, in two processes (most of its time is XLA
 ## compilation, one thread each); a file stays in one process so that its
 ## tests share their compiled functions
-test: $(STAMP)
+test: $(STAMP) chromium
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
 ## test-fast: the suite without tests marked slow
-test-fast: $(STAMP)
+test-fast: $(STAMP) chromium
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 ## bench: benchmarks (tables + JSON/PNG in bench/results/): analytic throughput, speed against
