@@ -299,14 +299,29 @@ def render_frames(setup: Setup, seed: int, progress: Progress | None = None, ill
     rate, rate_pose = None, None
     for frame in setup.frames:
         if frame.pose != rate_pose:
-            rate = _electron_rate(setup.poses[frame.pose].scene, setup.camera, setup.sensor, channel,
-                                  jnp.asarray(illumination))
+            scene = setup.poses[frame.pose].scene
+            rate = _electron_rate(scene, setup.camera, setup.sensor, channel, jnp.asarray(illumination))
+            if setup.plan.receiver_cosine_exponent != 1.0:
+                rate = rate * non_lambertian_factor(scene, setup.camera, setup.plan.receiver_cosine_exponent)
             rate_pose = frame.pose
         raw = np.array(_draw(frame_key(seed, frame.index), setup.sensor, rate * frame.exposure_time_s)).reshape(-1)
         raw[hot_index] = np.minimum(raw[hot_index] + hot_offset, white)
         yield frame, raw.reshape(ny, nx).astype(np.uint16)
         if progress is not None:
             progress(frame.index + 1, len(setup.frames), frame.file)
+
+
+def non_lambertian_factor(scene: Scene, camera: PinholeCamera, exponent: float) -> np.ndarray:
+    """cos(theta_c)^(exponent - 1) of every pixel's receiver point, theta_c the angle of incidence
+    from the light's centre: the plan's deliberately non-Lambertian receiver (1 where the pixel
+    misses the receiver or the light is below its horizon), shape (ny, nx)."""
+    x, y = pixel_centers(camera)
+    _, points, hits = pixel_to_receiver(camera, scene.receiver, x, y)
+    points = np.asarray(points, np.float64)
+    to_light = light_center(scene) - points
+    cosine = to_light @ np.asarray(scene.receiver.normal, np.float64) / np.linalg.norm(to_light, axis=-1)
+    lit = np.asarray(hits) & (cosine > 0.0)
+    return np.where(lit, np.where(lit, cosine, 1.0) ** (exponent - 1.0), 1.0)
 
 
 def dng_metadata(setup: Setup, exposure_time_s: float) -> DngMetadata:

@@ -133,6 +133,11 @@ class CapturePlan:
             null in capture.json); None: the light's emission and size and
             the receiver's albedo (see :func:`data_synth.capture.unknown_fields`).
         write_tiff: also write linear 16-bit TIFF copies of the frames.
+        receiver_cosine_exponent: m [1]; 1 is a Lambertian receiver. Otherwise
+            a deliberately non-Lambertian one, to test the cosine-law check:
+            its outgoing radiance is multiplied by cos(theta_c)^(m - 1),
+            theta_c the angle of incidence from the light's centre (for a
+            point light the reflected radiance then goes as cos^m).
         description: free text.
     """
 
@@ -144,6 +149,7 @@ class CapturePlan:
     hot_pixel_fraction: float = 0.0
     unknown: tuple[str, ...] | None = None
     write_tiff: bool = False
+    receiver_cosine_exponent: float = 1.0
     description: str = ""
 
 
@@ -186,7 +192,8 @@ def plan_from_dict(data) -> CapturePlan:
 def _plan(data) -> CapturePlan:
     fields.object_keys(data, "plan", required=("camera", "exposures_s"),
                        optional=("format_version", "description", "sensor", "series", "fiducials_st_m",
-                                 "hot_pixel_fraction", "unknown", "write_tiff"))
+                                 "hot_pixel_fraction", "unknown", "write_tiff",
+                                 "receiver_cosine_exponent"))
     if "format_version" in data:
         version = data["format_version"]
         if isinstance(version, bool) or version != FORMAT_VERSION:
@@ -206,6 +213,9 @@ def _plan(data) -> CapturePlan:
     write_tiff = data.get("write_tiff", False)
     if not isinstance(write_tiff, bool):
         raise PlanError(f"plan.write_tiff must be true or false, got {fields.show(write_tiff)}")
+    exponent = fields.number(data.get("receiver_cosine_exponent", 1.0), "plan.receiver_cosine_exponent", "")
+    if not 0.0 < exponent <= 10.0:
+        raise PlanError(f"plan.receiver_cosine_exponent must be in (0, 10], got {fields.show(exponent)}")
     bracket = _exposures(data["exposures_s"], "plan.exposures_s")
     listed = [_series(kind, series[kind], f"plan.series.{kind}") for kind in SERIES_KINDS if kind in series]
     return CapturePlan(
@@ -214,7 +224,7 @@ def _plan(data) -> CapturePlan:
         exposures_s=bracket,
         series=tuple(s if s.exposures_s else dataclasses.replace(s, exposures_s=bracket) for s in listed),
         fiducials_st_m=fiducials_st, hot_pixel_fraction=hot, unknown=unknown,
-        write_tiff=write_tiff, description=description,
+        write_tiff=write_tiff, receiver_cosine_exponent=exponent, description=description,
     )
 
 
