@@ -1,4 +1,4 @@
-"""Command-line interface: ``shadowfit render`` and ``shadowfit synth``.
+"""Command-line interface: ``shadowfit render``, ``synth``, ``fit``, ``laws``, ``report`` and ``demo``.
 
 The CLI parses arguments, loads the scene, calls the renderer and writes the
 results; it holds no physics. Every user error becomes one line
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -122,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     render_parser.set_defaults(handler=_render)
     _add_synth(commands)
     _add_fit(commands)
+    _add_laws(commands)
+    _add_report(commands)
+    _add_demo(commands)
     return parser
 
 
@@ -148,7 +152,8 @@ def _add_fit(commands) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     fit_parser.add_argument("capture", metavar="DIR", help="capture directory (docs/capture.md)")
     fit_parser.add_argument("-o", "--output", required=True, metavar="RESULT.json",
-                            help="result file (written atomically; its directory must exist)")
+                            help="result file (written atomically; its directory must exist); the images "
+                            "the report shows go beside it, with the suffix .npz (docs/report.md)")
     fit_parser.add_argument("--free", metavar="NAMES",
                             help="comma-separated free parameters (default: radiance,size,albedo for a rect light)")
     fit_parser.add_argument("--solver", choices=("lm", "gn", "lbfgsb"), default="lm",
@@ -168,6 +173,10 @@ def _add_fit(commands) -> None:
     fit_parser.add_argument("--starts", type=int, default=1, metavar="N",
                             help="solve from N starts (the closed-form one and N - 1 random ones off by up to "
                             "3x) and keep the best; RESULT.json says how many reached it (default 1)")
+    fit_parser.add_argument("--poses", metavar="LIST",
+                            help="fit only the frames of these poses: comma-separated indices into capture.json's "
+                            "poses, or 'base' for pose 0 (default: every pose; each pose's geometry is its own "
+                            "model evaluation)")
     fit_parser.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
     fit_parser.add_argument("--float32", action="store_true",
                             help="evaluate the model in float32 (faster; converged within 1e-2 standard errors "
@@ -224,6 +233,99 @@ def _add_synth(commands) -> None:
     synth.set_defaults(handler=_synth)
 
 
+LAWS_DESCRIPTION = """\
+Check the inverse-square and cosine laws on a capture's series (docs/laws.md).
+rho E (albedo x irradiance, pi L_out) is measured at one receiver point, the
+target (default: where the base pose's light axis meets the receiver), from
+a weighted quadratic surface fitted to every usable value within a small
+radius, in every pose.
+
+  light_distance series: the exact finite-source model (the renderer, with
+    the light's size fitted when capture.json leaves it unknown), the
+    distance beyond which the inverse-square law holds within 1 % (against
+    the five-times rule), E ~ d^-n fitted on the far-field poses (n = 2),
+    and which poses deviate from d^-2.
+  receiver_tilt / light_tilt series: E ~ cos^m(theta) fitted (m with its
+    standard error) and compared with the exact model's m.
+
+A violation is flagged where data and physics disagree by more than 3
+standard errors (e.g. a non-Lambertian receiver, uncorrected vignetting).
+"""
+
+
+def _add_laws(commands) -> None:
+    laws = commands.add_parser("laws", help="check the inverse-square and cosine laws on a capture's series",
+                               description=LAWS_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,
+                               epilog="Exit status: 0 on success (also when a law is violated: LAWS.json says so), "
+                               "2 on bad input (one line on stderr, nothing written).")
+    laws.add_argument("capture", metavar="DIR", help="capture directory with series poses (docs/capture.md)")
+    laws.add_argument("-o", "--output", required=True, metavar="LAWS.json",
+                      help="law-check file (written atomically; its directory must exist)")
+    laws.add_argument("--target", metavar="S,T", help="the receiver point (s, t) [m] to measure at "
+                      "(default: where the base pose's light axis meets the receiver)")
+    laws.add_argument("--radius", type=float, metavar="R", help="radius [m] of the region fitted around the "
+                      "target (default: a tenth of the light's distance, inside the target's albedo patch)")
+    laws.set_defaults(handler=_laws)
+
+
+REPORT_DESCRIPTION = """\
+Write a calibration report from a fit (docs/report.md): DIR/report.html, one
+self-contained HTML file with every figure embedded; the figures also as
+DIR/figures/*.png; the numbers as DIR/report.json. It shows the measured and
+predicted images, the residuals in sigma units, a penumbra profile, the
+parameters with uncertainties (truth and pulls with --truth), correlations,
+identifiability, model selection, the law checks (--laws), the speed-against-
+error benchmark (--bench) and the provenance.
+"""
+
+
+def _add_report(commands) -> None:
+    report = commands.add_parser("report", help="write a calibration report (HTML, PNG, JSON) from RESULT.json",
+                                 description=REPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="Exit status: 0 on success, 2 on bad input (one line on stderr, "
+                                 "nothing written).")
+    report.add_argument("result", metavar="RESULT.json", help="a fit's result (shadowfit fit), with its images "
+                        "sidecar beside it")
+    report.add_argument("--laws", metavar="LAWS.json", help="law checks to include (shadowfit laws)")
+    report.add_argument("--truth", metavar="truth.json", help="the truth of a synthetic capture: adds truth and "
+                        "pulls")
+    report.add_argument("--bench", metavar="BENCH.json", help="speed-against-error benchmark results "
+                        "(bench/speed_vs_error.py writes bench/results/speed_vs_error.json)")
+    report.add_argument("-o", "--output", required=True, metavar="DIR", help="report directory to create "
+                        "(must not exist unless --force)")
+    report.add_argument("--force", action="store_true", help="replace DIR if it exists")
+    report.set_defaults(handler=_report)
+
+
+DEMO_DESCRIPTION = """\
+The whole path on the embedded default, in one command: synthesise the
+default capture scene (a 0.5 m square light of 100 W/(m^2 sr) 1 m above
+the receiver, a black plate casting a soft shadow) with the demo plan
+(128 x 96 px RGGB; an exposure bracket, a light-distance series out to 17 m,
+light-tilt and receiver-tilt series) as DNG frames; fit the base pose's
+bracket; check the inverse-square and cosine laws on the series; write the
+calibration report. Prints the report's path and each fitted value's pull
+against the truth.
+
+  DIR/capture/      the synthetic capture (frames/*.dng, capture.json, truth.json)
+  DIR/RESULT.json   the fit (and RESULT.npz, its images)
+  DIR/LAWS.json     the law checks
+  DIR/report/       report.html, figures/*.png, report.json
+"""
+
+
+def _add_demo(commands) -> None:
+    demo = commands.add_parser("demo", help="synthesise, fit, check the laws and report on the embedded default",
+                               description=DEMO_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,
+                               epilog="Exit status: 0 on success, 1 if a fitted value lies more than 3 standard "
+                               "errors from the truth, 2 on bad input.")
+    demo.add_argument("-o", "--output", default="out/demo", metavar="DIR",
+                      help="output directory (default out/demo; must not exist unless --force)")
+    demo.add_argument("--force", action="store_true", help="replace DIR if it exists")
+    demo.add_argument("--seed", type=_seed, default=0, metavar="S", help="noise seed (default 0)")
+    demo.set_defaults(handler=_demo)
+
+
 def main(argv=None) -> int:
     """Run the ``shadowfit`` command line.
 
@@ -235,7 +337,9 @@ def main(argv=None) -> int:
     """
     jax.config.update("jax_enable_x64", True)  # the CLI computes in float64 unless --dtype says otherwise
     try:
+        argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
         args = build_parser().parse_args(argv)
+        args.command_line = [PROG, *argv]  # for the outputs' provenance
         return args.handler(args)
     except SystemExit as exit_:  # --help
         return exit_.code if isinstance(exit_.code, int) else USAGE_ERROR
@@ -310,13 +414,12 @@ def _synth(args) -> int:
 
 def _fit(args) -> int:
     """The ``fit`` subcommand."""
-    import json
-
     from fit.analysis import analyse
-    from fit.capture_file import load_capture, with_scene
+    from fit.capture_file import load_capture, select_poses, with_scene
     from fit.model import UNITS
+    from shadowfit.pipeline import fit_outputs, read_truth
+    from shadowfit.provenance import provenance
     from shadowfit.scene_file import scene_to_dict
-    from fit.result_file import analysis_document
 
     output = Path(args.output)
     if output.is_dir():
@@ -326,11 +429,9 @@ def _fit(args) -> int:
     truth = None
     if args.truth is not None:
         try:
-            truth = json.loads(Path(args.truth).read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as error:
-            raise _CliError(f"--truth {args.truth}: cannot read ({error})") from None
-        if not isinstance(truth, dict) or truth.get("kind") != "shadowfit.truth":
-            raise _CliError(f"--truth {args.truth}: not a truth.json (kind must be \"shadowfit.truth\")")
+            truth = read_truth(args.truth)
+        except ValueError as error:
+            raise _CliError(str(error)) from None
     if args.starts < 1:
         raise _CliError(f"--starts must be >= 1, got {args.starts}")
     if args.binning != 1 and (args.binning < 2 or args.binning % 2):
@@ -341,6 +442,8 @@ def _fit(args) -> int:
     say = lambda message: print(f"{PROG}: fit: {message}", file=sys.stderr, flush=True)  # noqa: E731
     say(f"loading {args.capture}")
     capture = load_capture(args.capture, binning=args.binning)
+    if args.poses is not None:
+        capture = select_poses(capture, _pose_list(args.poses))
     if scene is not None:
         capture = with_scene(capture, scene)
     say(f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values"
@@ -352,13 +455,13 @@ def _fit(args) -> int:
                            noise_known=not args.noise_unknown, **options)
     except ValueError as error:  # a free parameter the scene does not have
         raise _CliError(f"--free: {error}") from None
-    document = analysis_document(analysis, str(args.capture), truth)
-    with staged_outputs() as stage:
-        stage.json(output, document)
+    run = provenance(args.command_line, seed=args.seed, dtype="float32" if args.float32 else "float64",
+                     truth_seed=None if truth is None else truth.get("seed"))
+    _, sidecar = fit_outputs(capture, analysis, output, truth, run)
     result = analysis.result
     state = "converged" if result.converged else "DID NOT CONVERGE"
     print(f"{PROG}: wrote {output}: {analysis.model} model, {state} in {result.solution.iterations} iterations, "
-          f"chi2/dof = {result.reduced_chi2:.4g}")
+          f"chi2/dof = {result.reduced_chi2:.4g}; its images (for shadowfit report): {sidecar}")
     for name in result.layout.names:
         values = ", ".join(f"{v:.6g} +- {e:.2g}" for v, e in zip(result.values[name], result.standard_errors[name]))
         print(f"  {name} = {values} {UNITS[name]}")
@@ -367,6 +470,97 @@ def _fit(args) -> int:
     for verdict in analysis.verdicts:
         print(f"  note: {verdict.message}")
     return 0
+
+
+def _pose_list(text: str) -> list[int]:
+    """``--poses``: "base" or comma-separated pose indices."""
+    if text.strip() == "base":
+        return [0]
+    try:
+        poses = [int(item) for item in text.split(",") if item.strip()]
+    except ValueError:
+        raise _CliError(f"--poses must be 'base' or comma-separated pose indices, got {text!r}") from None
+    if not poses:
+        raise _CliError(f"--poses must name at least one pose, got {text!r}")
+    return poses
+
+
+def _laws(args) -> int:
+    """The ``laws`` subcommand."""
+    from fit.capture_file import load_capture
+    from shadowfit.pipeline import laws_output
+    from shadowfit.provenance import provenance
+
+    output = _file_output(args.output)
+    target = None
+    if args.target is not None:
+        try:
+            target = [float(v) for v in args.target.split(",")]
+        except ValueError:
+            target = []
+        if len(target) != 2 or not all(np.isfinite(target)):
+            raise _CliError(f"--target must be two numbers S,T in m, got {args.target!r}")
+    if args.radius is not None and not (np.isfinite(args.radius) and args.radius > 0):
+        raise _CliError(f"--radius must be > 0 m, got {args.radius} m")
+    say = lambda message: print(f"{PROG}: laws: {message}", file=sys.stderr, flush=True)  # noqa: E731
+    say(f"loading {args.capture}")
+    capture = load_capture(args.capture)
+    document = laws_output(capture, output, provenance(args.command_line), target, args.radius, progress=say)
+    print(f"{PROG}: wrote {output}")
+    checks = ([document["inverse_square"]] if document["inverse_square"] else []) + document["cosine"]
+    for check in checks:
+        print(f"  {'VIOLATION: ' if check['violation'] else ''}{check['verdict']}")
+    return 0
+
+
+def _report(args) -> int:
+    """The ``report`` subcommand."""
+    from reports import ReportInputError, build_report, check_output_directory, load_inputs, write_report
+    from shadowfit.provenance import provenance
+
+    output = Path(args.output)
+    try:
+        check_output_directory(output, args.force)  # before any work
+        inputs = load_inputs(args.result, laws_path=args.laws, truth_path=args.truth, bench_path=args.bench)
+        paths = write_report(build_report(inputs, provenance=provenance(args.command_line)), output, force=args.force)
+    except ReportInputError as error:
+        raise _CliError(str(error)) from None
+    print(f"{PROG}: wrote {paths.get('html', output / 'report.html')}")
+    return 0
+
+
+def _demo(args) -> int:
+    """The ``demo`` subcommand."""
+    from shadowfit.pipeline import DEMO_PULL_LIMIT, run_demo
+
+    output = Path(args.output)
+    if output.exists() and not args.force:
+        raise _CliError(f"-o/--output {output} exists (give --force to replace it)")
+    clock = time.perf_counter()
+    outcome = run_demo(output, force=args.force, seed=args.seed, command_line=args.command_line)
+    elapsed = time.perf_counter() - clock
+    print(f"{PROG}: demo: wrote {outcome.directory} in {elapsed:.0f} s "
+          f"({', '.join(f'{k} {v:.0f} s' for k, v in outcome.timings_s.items())})")
+    for name, values in outcome.pulls.items():
+        print(f"  {name}: pull against the truth {', '.join(f'{p:+.2f}' for p in values)} sigma")
+    for violation in outcome.violations:
+        print(f"  law check: {violation}")
+    print(f"{PROG}: demo: report: {outcome.report}")
+    if not outcome.within_truth:
+        print(f"{PROG}: demo: a fitted value lies more than {DEMO_PULL_LIMIT:g} standard errors from the truth",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _file_output(path) -> Path:
+    """An output file path whose directory exists and that is not a directory."""
+    output = Path(path)
+    if output.is_dir():
+        raise _CliError(f"-o/--output {output} is a directory, expected a file path")
+    if not output.parent.is_dir():
+        raise _CliError(f"-o/--output: output directory {output.parent} does not exist")
+    return output
 
 
 def _output_paths(args) -> tuple[Path, Path | None]:
