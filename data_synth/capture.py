@@ -37,6 +37,7 @@ from render.measurement import pixel_radiance, radial_flat_field, relative_illum
 from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, receiver_points, rect_vertices
 from render.sensor import Sensor, mean_electrons, simulate_raw
 from shadowfit import _fields as fields
+from shadowfit.output import replace_directory
 from shadowfit.scene_file import scene_to_dict
 
 FORMAT_VERSION = 1
@@ -376,7 +377,7 @@ def write_capture(directory, setup: Setup, seed: int, plan_data: dict | None = N
             np.save(staging / FLAT_FIELD_FILE, flat.astype(np.float32), allow_pickle=False)
         _write_json(staging / CAPTURE_FILE, capture_document(setup, flat is not None))
         _write_json(staging / TRUTH_FILE, truth_document(setup, seed, plan_data))
-        _replace(staging, target)
+        replace_directory(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         for parent in reversed(created):  # the parents this call made, innermost first
@@ -392,16 +393,6 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
-
-
-def _replace(staging: Path, target: Path) -> None:
-    if not target.exists():
-        os.rename(staging, target)
-        return
-    retired = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-    os.rename(target, retired / target.name)
-    os.rename(staging, target)
-    shutil.rmtree(retired, ignore_errors=True)
 
 
 def _tiff_name(frame: FramePlan) -> str:

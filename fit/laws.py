@@ -188,11 +188,10 @@ def pose_value(capture: Capture, pose: int, st, target, radius: float, seen) -> 
                         f"(s, t) = ({target[0]:.3g}, {target[1]:.3g}) m; {MIN_REGION_VALUES} needed")
     radiance = signal * scale
     sigma = model.noise_sigma(signal, capture.sensor, capture.pixels_per_value) * scale
-    for _ in range(2):  # then weights from the surface's prediction, not the noisy values (no Neyman bias)
-        weighted = design / sigma[:, None]
-        coefficients, *_ = np.linalg.lstsq(weighted, radiance / sigma, rcond=None)
-        predicted = design @ coefficients
-        sigma = model.noise_sigma(predicted / scale, capture.sensor, capture.pixels_per_value) * scale
+    weighted = design / sigma[:, None]
+    coefficients, *_ = np.linalg.lstsq(weighted, radiance / sigma, rcond=None)
+    # the second pass weights by the surface's prediction, not the noisy values (no Neyman bias)
+    sigma = model.noise_sigma(design @ coefficients / scale, capture.sensor, capture.pixels_per_value) * scale
     weighted = design / sigma[:, None]
     coefficients, *_ = np.linalg.lstsq(weighted, radiance / sigma, rcond=None)
     covariance = np.linalg.inv(weighted.T @ weighted)

@@ -65,7 +65,9 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``shadowfit`` argument parser with its subcommands."""
-    parser = _Parser(prog=PROG, description="Differentiable area-light and soft-shadow renderer.")
+    parser = _Parser(prog=PROG, description="Differentiable area-light and soft-shadow renderer and fitter: "
+                     "calibrate area lights from photos (synthesise captures, fit, check the inverse-square "
+                     "and cosine laws, report).")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     render_parser = commands.add_parser(
         "render", help="render irradiance and radiance of a scene to an .npz file",

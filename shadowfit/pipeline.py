@@ -18,7 +18,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 
-from shadowfit.output import staged_outputs
+from shadowfit.output import replace_directory, staged_outputs
 from shadowfit.progress import ProgressBar
 from shadowfit.provenance import provenance
 
@@ -184,20 +184,9 @@ def run_demo(directory, force: bool = False, seed: int = DEMO_SEED, stream=None,
             for role, entry in inputs.files.items()})
         write_report(build_report(inputs, provenance=command), staging / "report")
         timings["report"] = time.perf_counter() - clock
-        _replace_directory(staging, directory)
+        replace_directory(staging, directory)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return DemoOutcome(directory=directory, report=directory / "report" / "report.html", pulls=pulls(document),
                        violations=list(laws.get("violations", [])), timings_s=timings)
-
-
-def _replace_directory(staging: Path, target: Path) -> None:
-    """Move ``staging`` onto ``target``, removing an old ``target`` only once the new one is complete."""
-    if target.exists():
-        old = target.with_name(f".{target.name}.old.{os.getpid()}")
-        os.replace(target, old)
-        os.replace(staging, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(staging, target)

@@ -84,7 +84,9 @@ def test_report_opens_in_a_headless_browser(demo, tmp_path):
     assert page.console_errors == []
     assert page.screenshot_path.is_file() and page.screenshot_path.stat().st_size > 10_000
     figures = sorted(p.name for p in (directory / "report" / "figures").glob("*.png"))
-    assert len(page.images) == len(figures) >= 8
+    # images, residual map and histogram, penumbra, correlation, inverse square, cosine (+ the benchmark's
+    # speed-against-error plot where bench/results/speed_vs_error.json exists)
+    assert len(page.images) == len(figures) >= 7
     for image in page.images:
         assert image["complete"] and image["decoded"] and image["natural_width"] > 100, image
         assert image["distinct_colours"] >= MIN_DISTINCT_COLOURS and image["luminance_std"] > 1.0, image

@@ -22,6 +22,7 @@ import pytest
 import reports
 import reports.calibration
 import reports.figures
+import reports.sections
 from reports import ReportInputError, build_report, load_inputs, write_report
 from reports.html import format_measurement
 
@@ -486,17 +487,18 @@ def test_steepest_row_and_radiance():
     predicted[3] = [0, 0, 0, 50, 50]  # a reflectance edge: one jump, no neighbouring slope
     st = np.stack(np.meshgrid(np.arange(5) * 0.01, np.arange(4) * 0.01), axis=-1)
     used = np.ones((4, 5), bool)
-    assert reports.calibration.steepest_row(predicted, used, st) == 2
+    assert reports.sections.steepest_row(predicted, used, st) == 2
     used[2, 2] = False  # the penumbra now straddles an unused value
-    assert reports.calibration.steepest_row(predicted, used, st) == 1
-    assert reports.calibration.steepest_row(predicted[3:], used[3:], st[3:]) == 0  # only edges: the steepest
-    assert reports.calibration.steepest_row(predicted, np.zeros((4, 5), bool), st) is None
-    radiance = reports.calibration.radiance_from_dn(np.array([10.0, 10.0, 10.0]), np.array([2.0, 0.0, np.nan]))
+    assert reports.sections.steepest_row(predicted, used, st) == 1
+    assert reports.sections.steepest_row(predicted[3:], used[3:], st[3:]) == 0  # only edges: the steepest
+    assert reports.sections.steepest_row(predicted, np.zeros((4, 5), bool), st) is None
+    radiance = reports.sections.radiance_from_dn(np.array([10.0, 10.0, 10.0]), np.array([2.0, 0.0, np.nan]))
     assert radiance[0] == 5.0 and np.isnan(radiance[1:]).all()
 
 
 def test_no_jax_import():
-    source = "".join((Path(reports.__file__).parent / name).read_text()
-                     for name in ("__init__.py", "inputs.py", "figures.py", "html.py", "calibration.py"))
+    modules = sorted(Path(reports.__file__).parent.glob("*.py"))
+    assert {"calibration.py", "sections.py", "figures.py"} <= {m.name for m in modules}
+    source = "".join(module.read_text() for module in modules)
     assert not re.search(r"^\s*(import|from)\s+(jax|fit|render|data_synth)\b", source, re.M)
     assert not re.search(r"^\s*(import|from)\s+matplotlib\.pyplot|import pyplot", source, re.M)
