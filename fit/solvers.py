@@ -76,7 +76,8 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
     step (measured here: 130 s against 0.3 s warm on a 4-parameter fit).
 
     Args:
-        residual_fun: r(theta, *data), whitened residuals (M,).
+        residual_fun: r(theta, *data), whitened residuals (M,); pass it jitted (the eager solvers
+            call it as it is, and its Jacobian is taken of it, so both compile once).
         solver: "lm" (Levenberg-Marquardt), "gn" (Gauss-Newton) or "lbfgsb" (L-BFGS-B on 0.5 |r|^2,
             unbounded: the parameters are already unconstrained).
         max_iterations: iteration limit.
@@ -101,10 +102,10 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
 
     if solver == "lm":
         algorithm = _LevenbergMarquardt(residual_fun=guarded, maxiter=max_iterations, tol=tol,
-                                              damping_parameter=INITIAL_DAMPING,
-                                              stop_criterion="madsen-nielsen", xtol=STEP_TOLERANCE, gtol=tol,
-                                         solver="cholesky", materialize_jac=True, jac_fun=guarded_jacobian,
-                                              implicit_diff=False, jit=False)
+                                        damping_parameter=INITIAL_DAMPING,
+                                        stop_criterion="madsen-nielsen", xtol=STEP_TOLERANCE, gtol=tol,
+                                        solver="cholesky", materialize_jac=True, jac_fun=guarded_jacobian,
+                                        implicit_diff=False, jit=False)
     elif solver == "gn":
         algorithm = _DenseGaussNewton(residual_fun=guarded, maxiter=max_iterations, tol=tol,
                                       implicit_diff=False, jit=False)
