@@ -200,15 +200,17 @@ def pose_value(capture: Capture, pose: int, st, target, radius: float, seen) -> 
     return math.pi * float(coefficients[0]), math.pi * float(np.sqrt(covariance[0, 0])), len(signal), chi2 / dof
 
 
-def measure(capture: Capture, target=None, radius_m: float | None = None) -> tuple[list[PoseValue], dict]:
-    """rho E at the target in every pose of the capture.
+def measure(capture: Capture, target=None, radius_m: float | None = None,
+            scenes=None) -> tuple[list[PoseValue], dict]:
+    """rho E at the target in every pose of the capture (``scenes``: each pose's scene, default
+    :func:`fit.fitter.scenes_from_capture`).
 
     Returns:
         (values, target): one :class:`PoseValue` per pose, and the target's
         description {"receiver_st_m", "radius_m", "albedo"} (albedo None
         where capture.json leaves it unknown).
     """
-    scenes = scenes_from_capture(capture)
+    scenes = scenes_from_capture(capture) if scenes is None else scenes
     base = scenes[0]
     st0 = target_st(base) if target is None else np.asarray(target, np.float64)
     radius = region_radius(base, st0) if radius_m is None else float(radius_m)
@@ -420,8 +422,9 @@ def _light_size_entry(scene, factor, factor_error) -> dict:
     return {"shape": "point"}
 
 
-def inverse_square_check(scenes, points, poses, values, sigma, fit_size: bool) -> dict:
-    """The inverse-square check of a distance series (see the module docstring)."""
+def inverse_square_check(scenes, points, poses, values, sigma, fit_size: bool) -> tuple[dict, float, float]:
+    """The inverse-square check of a distance series (see the module docstring): its LAWS.json entry,
+    and the fitted size factor with its standard error (for the cosine checks' exact model)."""
     source = finite_source_fit(scenes, points, values, sigma, fit_size)
     factor = source["factor"]
     resolved = not fit_size or source["factor_error"] <= SIZE_RESOLVED_LIMIT * factor
@@ -486,10 +489,11 @@ def inverse_square_check(scenes, points, poses, values, sigma, fit_size: bool) -
               "size_resolved": bool(resolved), "rho_L_W_per_m2_sr": source["scale"],
               "intensity_times_albedo_W_per_sr": source["scale"] * light_area(scaled_light(base, factor)),
               "chi2": source["chi2"], "dof": dof, "p_value": p_value}
-    return {"points": points_out, "power_law": power_law, "finite_source": finite, "curves": curves,
-            "distance_1_percent_m": d_limit, "largest_dimension_m": dimension,
-            "five_times_rule_m": FIVE_TIMES_RULE * dimension if dimension > 0 else None,
-            "violation": bool(problems), "verdict": verdict}
+    check = {"points": points_out, "power_law": power_law, "finite_source": finite, "curves": curves,
+             "distance_1_percent_m": d_limit, "largest_dimension_m": dimension,
+             "five_times_rule_m": FIVE_TIMES_RULE * dimension if dimension > 0 else None,
+             "violation": bool(problems), "verdict": verdict}
+    return check, factor, source["factor_error"]
 
 
 def cosine_check(kind: str, scenes, points, poses, values, sigma, factor: float | None,
@@ -575,8 +579,8 @@ def check_laws(capture: Capture, target=None, radius_m: float | None = None, pro
         raise LawsError(f"{capture.directory}: no light_distance, light_tilt or receiver_tilt series in "
                         f"capture.json's poses: nothing to check")
     say(f"measuring rho E at the target in {len(kinds)} poses")
-    values, target_entry = measure(capture, target, radius_m)
     scenes = scenes_from_capture(capture)
+    values, target_entry = measure(capture, target, radius_m, scenes)
     st = np.asarray(target_entry["receiver_st_m"])
     points = [world_point(s, st) for s in scenes]
     fit_size = any(name in capture.unknown for name in ("light.size", "light.radius"))
@@ -593,10 +597,10 @@ def check_laws(capture: Capture, target=None, radius_m: float | None = None, pro
     if "light_distance" in present:
         say("inverse-square check: fitting the exact finite-source model")
         index, s, x, v, e = series("light_distance")
-        check = inverse_square_check(s, x, index, v, e, fit_size)
+        check, fitted, fitted_error = inverse_square_check(s, x, index, v, e, fit_size)
         document["inverse_square"] = check
         if check["finite_source"]["size_resolved"]:
-            factor, factor_error = _factor_from(check, scenes[0])
+            factor, factor_error = fitted, fitted_error
     for kind in ("receiver_tilt", "light_tilt"):
         if kind in present:
             say(f"cosine check: {kind}")
@@ -605,18 +609,3 @@ def check_laws(capture: Capture, target=None, radius_m: float | None = None, pro
     checks = ([document["inverse_square"]] if document["inverse_square"] else []) + document["cosine"]
     document["violations"] = [c["verdict"] for c in checks if c["violation"]]
     return document
-
-
-def _factor_from(check, scene) -> tuple[float, float]:
-    """The size factor the inverse-square check fitted, and its standard error, from its report."""
-    entry = check["finite_source"]
-    light = scene.light
-    if isinstance(light, RectLight):
-        reference = float(light.size[0])
-        return entry["size_m"][0] / reference, entry["size_standard_error_m"][0] / reference
-    if isinstance(light, DiskLight):
-        reference = float(light.radius)
-        return entry["radius_m"] / reference, entry["radius_standard_error_m"] / reference
-    if isinstance(light, PolygonLight):
-        return float(entry["scale"]), 0.0
-    return 1.0, 0.0

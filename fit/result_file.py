@@ -140,7 +140,7 @@ def images_arrays(capture, analysis) -> tuple[dict, dict]:
     noise, mask, DN per unit radiance and receiver coordinates, and every used value's whitened
     residual. Returns (the RESULT.json ``images`` entry without ``file``, name -> array)."""
     from fit.capture_file import receiver_coordinates
-    from fit.fitter import predicted_values, scenes_from_capture
+    from fit.fitter import predicted_values
 
     result = analysis.result
     predicted = predicted_values(capture, result, analysis.fixed.get("albedo"))
@@ -149,7 +149,7 @@ def images_arrays(capture, analysis) -> tuple[dict, dict]:
     frame = display_frame(capture, used)
     pose = int(capture.pose[frame])
     exposure = float(capture.exposure_s[frame])
-    st = receiver_coordinates(capture, scenes_from_capture(capture))[pose]
+    st = receiver_coordinates(capture, result.scenes)[pose]  # the fit moves no receiver
     whitened = ((capture.signal - predicted) / sigma)[used]
     arrays = {
         "measured_dn": capture.signal[frame].astype(np.float32),

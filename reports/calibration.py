@@ -59,13 +59,18 @@ class Report:
 # --- the report ----------------------------------------------------------------------------------
 
 def _report_provenance(given: dict | None) -> dict:
+    """The given provenance; package versions of its own only where none are given (``reports``
+    does not import :mod:`shadowfit.provenance`, which imports JAX through its package)."""
+    given = dict(given or {})
+    if "versions" in given:
+        return given
     versions = {"python": sys.version.split()[0]}
     for name in REPORT_PACKAGES:
         try:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
-    return {"versions": versions, **(given or {})}
+    return {"versions": versions, **given}
 
 
 def build_report(inputs: ReportInputs, provenance: dict | None = None) -> Report:

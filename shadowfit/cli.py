@@ -423,11 +423,7 @@ def _fit(args) -> int:
     from shadowfit.provenance import provenance
     from shadowfit.scene_file import scene_to_dict
 
-    output = Path(args.output)
-    if output.is_dir():
-        raise _CliError(f"-o/--output {output} is a directory, expected a file path")
-    if not output.parent.is_dir():
-        raise _CliError(f"-o/--output: output directory {output.parent} does not exist")
+    output = _file_output(args.output)
     truth = None
     if args.truth is not None:
         try:

@@ -21,15 +21,6 @@ from tests.browser import inspect_page
 MIN_DISTINCT_COLOURS = 16  # a figure with fewer is taken as blank (a plot has axes, text and data)
 
 
-@pytest.fixture(autouse=True)
-def x64_restored():
-    import jax
-
-    previous = jax.config.read("jax_enable_x64")
-    yield
-    jax.config.update("jax_enable_x64", previous)
-
-
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     """Run the demo once: (output directory, exit status, stdout, stderr)."""
