@@ -65,7 +65,7 @@ def _row(name, result: FitResult) -> dict:
 
 
 def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool = True, progress=None,
-            noise_known: bool = True, **fit_options) -> Analysis:
+            noise_known: bool = True, noise_known_exactly: bool = False, **fit_options) -> Analysis:
     """Fit a capture, name what it cannot determine, fit what it can, and choose the model.
 
     Args:
@@ -74,21 +74,22 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
         solver: "lm", "gn" or "lbfgsb".
         select_model: also fit the point model where the size is free.
         progress: optional callable(message) for progress lines.
-        noise_known: see :func:`fit.fitter.fit_capture`.
+        noise_known, noise_known_exactly: see :func:`fit.fitter.fit_capture`.
         fit_options: passed to every :func:`fit.fitter.fit_capture` (starts, seed, dtype, max_iterations).
     """
     say = progress or (lambda message: None)
+    noise = {"noise_known": noise_known, "noise_known_exactly": noise_known_exactly}
     scenes = scenes_from_capture(capture)
     free = tuple(default_free(scenes[0]) if free is None else free)
     say(f"fitting {', '.join(free)} ({solver}; the first fit of a structure includes compilation)")
-    first = fit_capture(capture, free, solver, noise_known=noise_known, **fit_options)
+    first = fit_capture(capture, free, solver, **noise, **fit_options)
     verdicts = first.verdicts
     combinations, unidentified, fixed = {}, (), {}
     area = first
     if any(v.kind == "product" for v in verdicts) and "albedo" in free and "radiance" in free:
         reduced = tuple(n for n in free if n != "albedo")
         say(f"albedo and radiance are degenerate: refitting {', '.join(reduced)} with the albedo fixed at {FIXED_ALBEDO}")
-        area = fit_capture(capture, reduced, solver, albedo=FIXED_ALBEDO, noise_known=noise_known,
+        area = fit_capture(capture, reduced, solver, albedo=FIXED_ALBEDO, **noise,
                            **fit_options)
         radiance, error = float(area.values["radiance"][0]), float(area.standard_errors["radiance"][0])
         combinations["albedo_x_radiance"] = {"value": FIXED_ALBEDO * radiance, "standard_error": FIXED_ALBEDO * error,
@@ -101,7 +102,7 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
     if select_model and size_name is not None:
         point_free = ("intensity",) + tuple(n for n in free if n not in ("radiance", size_name))
         say(f"fitting the point model ({', '.join(point_free)}) for model selection")
-        point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"), noise_known=noise_known,
+        point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"), **noise,
                             **fit_options)
         rows.append(_row("point", point))
         area_row, point_row = rows

@@ -15,10 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fit import model
+from fit import goodness, model, outliers
 from fit.binning import straddling_blocks
 from fit.capture_file import SATURATION_MARGIN_DN, Capture
 from fit.identify import diagnose
+from fit.regions import region_maps
 from fit.solvers import MAX_ITERATIONS, Solution, make_solver, solve
 from render.scene import RectLight
 from shadowfit.scene_file import scene_from_dict
@@ -56,6 +57,9 @@ class FitResult:
             "converged", and each one's "chi2".
         data: what was fitted: "frames", "values" (frames x values per
             frame), "used", "binning" [px], "pixel_mapping", "dtype".
+        outliers: the values left out as outliers (:class:`fit.outliers.Outliers`).
+        model_mismatch: None, or the verdict of :func:`fit.goodness.verdict`
+            (the reduced chi^2 exceeds what the noise allows).
         timings_s: seconds for "start", "compile_and_solve" (first solve of this
             structure includes compilation), "covariance".
     """
@@ -77,6 +81,8 @@ class FitResult:
     observations: object = None
     starts: dict | None = None
     data: dict | None = None
+    outliers: object = None
+    model_mismatch: dict | None = None
 
     @property
     def reduced_chi2(self) -> float:
@@ -85,6 +91,11 @@ class FitResult:
     @property
     def converged(self) -> bool:
         return self.solution.converged
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(ny, nx) of the fitted values' grid."""
+        return tuple(self.data["image_shape"])
 
 
 def default_free(scene) -> tuple[str, ...]:
@@ -132,8 +143,8 @@ def observations(capture: Capture, scenes) -> model.Observations:
     solve only (see :func:`reweighted`)."""
     count = capture.x_px.size
     signal = capture.signal.reshape(len(capture.signal), count)
-    weight = fitted_mask(capture, scenes).reshape(signal.shape) / model.noise_sigma(signal, capture.sensor,
-                                                                                    capture.pixels_per_value)
+    weight = fitted_mask(capture, scenes).reshape(signal.shape) / model.noise_sigma(
+        signal, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
     st = capture.receiver_st()
     return model.Observations(
         signal=jnp.asarray(signal), weight=jnp.asarray(weight), exposure=jnp.asarray(capture.exposure_s),
@@ -237,7 +248,7 @@ def reweighted(capture: Capture, data, residual, theta, args):
 def guarded_weights(capture: Capture, predicted, used) -> np.ndarray:
     """1 / sigma at the predicted signal where ``used`` and the prediction (of a block's brightest
     pixel, when binned) is more than CLIP_GUARD_SIGMA below the white level; 0 elsewhere."""
-    sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value)
+    sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
     peak = predicted * capture.peak_share.ravel()  # the brightest pixel of a binned block
     headroom = float(capture.sensor.white_level) - float(capture.sensor.black_level) - SATURATION_MARGIN_DN
     return np.where(used & (peak + CLIP_GUARD_SIGMA * model.noise_sigma(peak, capture.sensor) < headroom),
@@ -247,7 +258,7 @@ def guarded_weights(capture: Capture, predicted, used) -> np.ndarray:
 def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | None = None,
                 max_iterations: int = MAX_ITERATIONS, albedo: float | None = None,
                 noise_known: bool = True, starts: int = 1, seed: int = 0,
-                dtype=jnp.float64) -> FitResult:
+                dtype=jnp.float64, noise_known_exactly: bool = False) -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -261,6 +272,9 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         noise_known: the sensor's gain and read noise in capture.json are
             calibrated (the covariance is (J^T J)^-1); False scales it by
             the reduced chi^2, for noise known only up to a factor.
+        noise_known_exactly: where the fit has a ``model_mismatch`` verdict
+            (:mod:`fit.goodness`), keep the covariance (J^T J)^-1 instead of
+            scaling it by the reduced chi^2 (the default scales it).
         starts: solves from this many starts: the start, and starts - 1
             random ones off from it by a factor in [1/3, 3] (log-uniform) per
             parameter; the lowest chi^2 is kept and ``result.starts`` says
@@ -269,9 +283,18 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         dtype: float dtype of the model evaluation (jnp.float64 or
             jnp.float32); the solver's bookkeeping stays float64.
 
+    After the first solve, values beyond ``fit.outliers.OUTLIER_SIGMA`` of
+    the prediction are left out and the fit repeated until that set is
+    stable (:mod:`fit.outliers`; ``result.outliers``); a reduced chi^2
+    beyond what the noise allows gives ``result.model_mismatch``
+    (:mod:`fit.goodness`).
+
     Returns:
         A :class:`FitResult`. ``result.converged`` is False when the solver
         did not reach an optimum; the result is still returned, never hidden.
+
+    Raises:
+        fit.outliers.OutlierError: more than half the values are outliers.
     """
     if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) or starts < 1:
         raise ValueError(f"starts must be a whole number >= 1, got {starts!r}")
@@ -303,19 +326,65 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
             solution = dataclasses.replace(solution, converged=False)  # reported as not converged
             break
         args, solution = new_args, new
+    found = None
+    if np.all(np.isfinite(solution.theta)):
+        solution, args, found = _without_outliers(capture, solution, args, residual, jacobian, compiled, solver,
+                                                  max_iterations)
     timings["compile_and_solve"] = time.perf_counter() - clock
     clock = time.perf_counter()
     result = summarise(layout, solution, np.asarray(jacobian(jnp.asarray(solution.theta), *args), np.float64),
                        int(np.count_nonzero(np.asarray(args[0].weight))), scenes, base_center, timings)
     summary = {"frames": int(len(capture.signal)), "values": int(np.asarray(args[0].weight).size),
                "used": result.used, "binning": int(capture.binning), "pixel_mapping": capture.pixel_mapping,
-               "dtype": str(np.dtype(args[0].signal.dtype))}
+               "dtype": str(np.dtype(args[0].signal.dtype)), "image_shape": list(capture.x_px.shape)}
     result = dataclasses.replace(result, observations=args[0], starts=start_agreement(trials, best_start, result),
-                                 data=summary)
-    if not noise_known:
+                                 data=summary, outliers=found)
+    mismatched = result.reduced_chi2 > goodness.mismatch_limit(result.dof) and np.isfinite(result.chi2)
+    if not noise_known or (mismatched and not noise_known_exactly):
         result = scaled_by_reduced_chi2(result)
+    if mismatched:
+        where = goodness.where_mismatched(
+            np.asarray(residual(jnp.asarray(result.theta), *args), np.float64).reshape(args[0].weight.shape),
+            np.asarray(args[0].weight) > 0, capture.x_px.shape, region_maps(capture, result.scenes))
+        result = dataclasses.replace(result, model_mismatch=goodness.verdict(
+            result.chi2, result.dof, where, scaled=not noise_known or not noise_known_exactly))
     timings["covariance"] = time.perf_counter() - clock
     return result
+
+
+def _predicted(residual, theta, args) -> np.ndarray:
+    """Predicted black-subtracted DN of every value and frame (F, N), masked ones too."""
+    data = args[0]
+    unit = dataclasses.replace(data, weight=jnp.ones_like(data.weight))  # residual = measured - predicted
+    difference = np.asarray(residual(jnp.asarray(theta), unit, *args[1:]), np.float64).reshape(data.signal.shape)
+    return np.asarray(data.signal, np.float64) - difference
+
+
+def _without_outliers(capture, solution, args, residual, jacobian, compiled, solver, max_iterations):
+    """The outlier loop of :mod:`fit.outliers` around the solver: returns (solution, args, Outliers)."""
+    candidates = np.asarray(args[0].weight) > 0
+    state = {"solution": solution, "args": args}
+
+    def z_of():
+        predicted = _predicted(residual, state["solution"].theta, state["args"])
+        sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
+        return (np.asarray(args[0].signal, np.float64) - predicted) / sigma
+
+    def refit(mask):
+        predicted = _predicted(residual, state["solution"].theta, state["args"])
+        weight = guarded_weights(capture, predicted, candidates & ~mask)
+        new_args = (dataclasses.replace(args[0], weight=jnp.asarray(weight, args[0].weight.dtype)),) + args[1:]
+        new = solve(compiled, residual, jacobian, state["solution"].theta, new_args, solver, max_iterations)
+        if np.all(np.isfinite(new.theta)):
+            state["solution"], state["args"] = new, new_args
+
+    found = outliers.reject(candidates, z_of, refit)
+    return state["solution"], state["args"], found
+
+
+def capture_prnu(capture) -> float:
+    """The capture's photo-response non-uniformity [1] (0 where capture.json gives none)."""
+    return float(getattr(capture, "prnu_rms", 0.0) or 0.0)
 
 
 def predicted_values(capture: Capture, result: FitResult, albedo: float | None = None) -> np.ndarray:

@@ -233,12 +233,15 @@ jax.tree_util.register_dataclass(Observations, data_fields=[f.name for f in data
                                  meta_fields=[])
 
 
-def noise_sigma(signal, sensor, pixels_per_value: int = 1) -> np.ndarray:
+def noise_sigma(signal, sensor, pixels_per_value: int = 1, prnu_rms: float = 0.0) -> np.ndarray:
     """Standard deviation of each value [DN] from the sensor model at ``signal`` [DN]: shot noise of
-    its electrons plus, for each of its ``pixels_per_value`` pixels, read noise and quantisation."""
-    electrons = np.maximum(np.asarray(signal), 0.0) * float(sensor.gain)
+    its electrons plus, for each of its ``pixels_per_value`` pixels, read noise and quantisation,
+    plus an uncorrected photo-response non-uniformity ``prnu_rms`` [1] carried in the variance,
+    (prnu_rms signal)^2 / pixels_per_value (a block's pixels have independent gains)."""
+    signal = np.maximum(np.asarray(signal), 0.0)
+    electrons = signal * float(sensor.gain)
     variance = ((electrons + pixels_per_value * float(sensor.read_noise) ** 2) / float(sensor.gain) ** 2
-                + pixels_per_value * QUANTISATION_VARIANCE)
+                + pixels_per_value * QUANTISATION_VARIANCE + (prnu_rms * signal) ** 2 / pixels_per_value)
     return np.sqrt(variance)
 
 

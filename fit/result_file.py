@@ -75,6 +75,8 @@ def result_document(result: FitResult, capture_directory: str, truth: dict | Non
         "singular_values": result.singular_values.tolist(),
         "data": result.data,
         "multi_start": result.starts or {},
+        "outliers": None if result.outliers is None else result.outliers.summary(result.image_shape),
+        "model_mismatch": result.model_mismatch,
         "timings_s": result.timings_s,
     }
 
@@ -140,12 +142,12 @@ def images_arrays(capture, analysis) -> tuple[dict, dict]:
     noise, mask, DN per unit radiance and receiver coordinates, and every used value's whitened
     residual. Returns (the RESULT.json ``images`` entry without ``file``, name -> array)."""
     from fit.capture_file import receiver_coordinates
-    from fit.fitter import predicted_values
+    from fit.fitter import capture_prnu, predicted_values
 
     result = analysis.result
     predicted = predicted_values(capture, result, analysis.fixed.get("albedo"))
     used = (np.asarray(result.observations.weight) > 0).reshape(capture.signal.shape)
-    sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value)
+    sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
     frame = display_frame(capture, used)
     pose = int(capture.pose[frame])
     exposure = float(capture.exposure_s[frame])
@@ -159,6 +161,8 @@ def images_arrays(capture, analysis) -> tuple[dict, dict]:
         "dn_per_radiance": (capture.response * exposure / float(capture.sensor.gain)).astype(np.float32),
         "receiver_st_m": st.astype(np.float32),
         "whitened_residuals": whitened.astype(np.float32),
+        "outliers": (np.zeros(capture.signal.shape[1:], bool) if result.outliers is None
+                     else result.outliers.mask.reshape(capture.signal.shape)[frame]),
     }
     return {"frame": frame, "exposure_s": exposure, "pose": pose}, arrays
 

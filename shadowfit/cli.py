@@ -166,6 +166,10 @@ def _add_fit(commands) -> None:
     fit_parser.add_argument("--noise-unknown", action="store_true",
                             help="the sensor's gain and read noise are known only up to a factor: scale the "
                             "covariance by the reduced chi^2 (default: capture.json's noise model is calibrated)")
+    fit_parser.add_argument("--noise-known-exactly", action="store_true",
+                            help="where the fit's chi2/dof exceeds what the noise allows (a model_mismatch "
+                            "verdict), keep the standard errors of the noise model instead of scaling them by "
+                            "sqrt(chi2/dof) (default: scale them)")
     fit_parser.add_argument("--scene", metavar="SCENE.json",
                             help="the scene to fit (docs/scene.md), in place of capture.json's; only for a "
                             "capture with one pose. Its values are the fixed values and the free ones' defaults")
@@ -419,6 +423,7 @@ def _fit(args) -> int:
     from fit.analysis import analyse
     from fit.capture_file import load_capture, select_poses, with_scene
     from fit.model import UNITS
+    from fit.outliers import OutlierError
     from shadowfit.pipeline import fit_outputs, read_truth
     from shadowfit.provenance import provenance
     from shadowfit.scene_file import scene_to_dict
@@ -450,7 +455,10 @@ def _fit(args) -> int:
     options = {"starts": args.starts, "seed": args.seed, "dtype": jnp.float32 if args.float32 else jnp.float64}
     try:
         analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say,
-                           noise_known=not args.noise_unknown, **options)
+                           noise_known=not args.noise_unknown, noise_known_exactly=args.noise_known_exactly,
+                           **options)
+    except OutlierError as error:
+        raise _CliError(str(error)) from None
     except ValueError as error:  # a free parameter the scene does not have
         raise _CliError(f"--free: {error}") from None
     run = provenance(args.command_line, seed=args.seed, dtype="float32" if args.float32 else "float64",
@@ -458,8 +466,15 @@ def _fit(args) -> int:
     _, sidecar = fit_outputs(capture, analysis, output, truth, run)
     result = analysis.result
     state = "converged" if result.converged else "DID NOT CONVERGE"
+    if result.model_mismatch is not None:
+        state += " but the model does not describe the data"
     print(f"{PROG}: wrote {output}: {analysis.model} model, {state} in {result.solution.iterations} iterations, "
           f"chi2/dof = {result.reduced_chi2:.4g}; its images (for shadowfit report): {sidecar}")
+    if result.model_mismatch is not None:
+        print(f"{PROG}: {result.model_mismatch['message']}")
+    if result.outliers is not None and result.outliers.count:
+        print(f"  outliers: {result.outliers.count} values left out beyond {result.outliers.threshold_sigma:g} sigma "
+              f"({int(result.outliers.hot_pixels.sum())} pixels in every frame), listed in RESULT.json")
     for name in result.layout.names:
         values = ", ".join(f"{v:.6g} +- {e:.2g}" for v, e in zip(result.values[name], result.standard_errors[name]))
         print(f"  {name} = {values} {UNITS[name]}")
