@@ -20,7 +20,9 @@ from render.irradiance import (
     radiance_from_irradiance,
 )
 from render.montecarlo import irradiance_mc, irradiance_mc_with_error
-from render.measurement import pixel_radiance
+from render.coverage import square_overlap
+from render.measurement import footprint_radiance, pixel_radiance
+from render.psf import gaussian_psf, psf_radius_px
 from render.raytrace import segment_visible, visible
 from render.sensor import Sensor
 from render.scene import (
@@ -49,5 +51,6 @@ __all__ = [
     "box_face_normals", "default_receiver", "receiver_points", "albedo_at",
     "rect_vertices", "rectangle_corners",
     "irradiance_mc", "irradiance_mc_with_error", "visible", "segment_visible",
-    "PinholeCamera", "look_at", "Sensor", "pixel_radiance",
+    "PinholeCamera", "look_at", "Sensor", "pixel_radiance", "footprint_radiance", "square_overlap",
+    "gaussian_psf", "psf_radius_px",
 ]

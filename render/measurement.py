@@ -11,6 +11,12 @@ mean photo-electrons (see :mod:`render.sensor`) with the relative
 illumination a = cos^4(theta) * F(x, y): the natural falloff of an ideal
 lens off the optical axis, times a flat-field map F (1 where absent).
 
+Two pixel models are provided. :func:`pixel_radiance` samples the radiance
+along the pixel-centre ray only. :func:`footprint_radiance` averages it over
+the pixel's square (the footprint): the smooth irradiance by Gauss-Legendre
+nodes and a linear fit, the albedo edges of reference patches and the
+silhouettes of occluders by exact polygon coverage (:mod:`render.coverage`).
+
 This module is shared by :mod:`data_synth`, which draws noisy frames from it,
 and :mod:`fit`, which fits the scene to measured frames through it.
 """
@@ -20,10 +26,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from render.camera import PinholeCamera, cos4_falloff, pixel_to_receiver
-from render.irradiance import radiance
+import numpy as np
+
+from render.camera import PinholeCamera, apply_homography, cos4_falloff, pixel_to_receiver, project
+from render.coverage import square_overlap
+from render.irradiance import irradiance, radiance
+from render.quadrature import gauss_legendre
 from render.raytrace import visible
-from render.scene import Scene
+from render.scene import Receiver, Scene, receiver_points
+from render.shadow import occluder_pieces
 from render.sensor import Sensor, mean_electrons
 
 Array = jax.Array
@@ -92,3 +103,306 @@ def expected_electrons(scene: Scene, camera: PinholeCamera, sensor: Sensor, x, y
     """
     radiance_seen, _ = pixel_radiance(scene, camera, x, y)
     return mean_electrons(sensor, radiance_seen, exposure_time, channel, illumination)
+
+
+# ---------------------------------------------------------------- footprint model
+
+# A coverage within this many float epsilons of 0 or of the square's area,
+# times (1 + polygon extent / half-width) to cover the rounding of the
+# clipped vertices, counts as empty or as full [1].
+COVERAGE_ULPS = 64
+# Default Gauss-Legendre order per axis of the irradiance nodes of
+# footprint_radiance (order^2 nodes per footprint).
+FOOTPRINT_ORDER = 2
+# Corners of a unit square about its centre, in the order of a boundary walk.
+_SQUARE_CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+
+def _float_dtype(*arrays):
+    """The floating dtype the arrays promote to (the default float if they are all integers)."""
+    dtype = jnp.result_type(*arrays)
+    return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
+
+
+def _coverage_tolerance(vertices_px, center, half_width, square_area):
+    """Rounding tolerance [px^2], (N,), of a clipped area for vertices (V, 2) against squares (N,)."""
+    eps = float(np.finfo(square_area.dtype).eps)
+    extent = jnp.max(jnp.abs(vertices_px[None, :, :] - center[:, None, :]), axis=(-2, -1))
+    extent = jax.lax.stop_gradient(jnp.where(jnp.isfinite(extent), extent, 0.0))
+    return COVERAGE_ULPS * eps * (1.0 + extent / half_width) * square_area
+
+
+def _patch_corners(receiver: Receiver) -> Array:
+    """Corners (P, 4, 2) [m] of the receiver's patches in (s, t), in boundary order."""
+    half = 0.5 * receiver.patch_sizes
+    return receiver.patch_centers[:, None, :] + jnp.asarray(_SQUARE_CORNERS, half.dtype) * half[:, None, :]
+
+
+def _patches_overlap(receiver: Receiver, i: int, j: int) -> Array:
+    """Whether patches i and j share interior points (rectangles in (s, t))."""
+    gap = jnp.abs(receiver.patch_centers[i] - receiver.patch_centers[j])
+    return jnp.all(gap < 0.5 * (receiver.patch_sizes[i] + receiver.patch_sizes[j]))
+
+
+def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0, order: int = FOOTPRINT_ORDER,
+                       receiver_from_pixel=None) -> tuple[Array, Array]:
+    """Radiance averaged over square pixel footprints [W/(m^2 sr)], and where that average is exact.
+
+    A pixel records the mean, over its square in the image plane, of the
+    radiance seen along each ray: L_out = rho E / pi where the ray reaches
+    the receiver, 0 where a (black) occluder hides it. The footprint of
+    centre (x, y) and width w is [x - w/2, x + w/2] x [y - w/2, y + w/2] [px];
+    w = 1 for one pixel, w = b for a b x b binned block centred on (x, y).
+
+    The integrand is split into a smooth factor and discontinuities:
+
+    * the irradiance E (with exact cast shadows, :func:`render.irradiance.irradiance`)
+      is evaluated at order x order Gauss-Legendre nodes of the square; their
+      weighted mean Ebar is the footprint mean of E (exact for polynomials
+      of degree 2 order - 1 per axis), and the weighted least-squares fit of
+      a linear function over the nodes gives the in-square gradient g
+      [W/m^2/px] (0 for order 1);
+    * the albedo map and the occluder silhouettes are piecewise constant
+      with polygonal borders in the image: the reference patches
+      (rectangles in receiver (s, t), mapped into the image by the
+      receiver-to-pixel homography) and the occluders (projected polygons;
+      for a box its camera-facing faces, whose projections tile the
+      silhouette) are clipped against the square exactly
+      (:func:`render.coverage.square_overlap`), giving each region's area a_r
+      and centroid c_r.
+
+    With A = w^2 the square's area and c its centre, the average is
+
+        L = (1 / pi) sum_r rho_r (a_r / A) (Ebar + g . (c_r - c))
+
+    over the visible regions r (the region of an occluder contributes 0):
+    the linear model of E evaluated at each region's centroid, exact for E
+    linear over the footprint and otherwise in error by O(w^2) times the
+    second derivatives of E on the partial regions only.
+
+    Accuracy limit: E itself is only piecewise smooth. Where an occluder
+    edge runs parallel to a light edge (a square plate under a square
+    light), E's gradient jumps across the penumbra's and the umbra's
+    borders, and the nodes integrate that kink with an error of order
+    (gradient jump) w^2 / order^2: about 4e-3 of the brightest pixel at
+    order 2 in the capture scene of tests/render/test_footprint.py, against
+    5e-5 of the pixel's value in smooth footprints and 8e-5 of the
+    brightest at patch borders and silhouettes.
+
+    The exact treatment covers a footprint in which, after removing what
+    is fully covered (a patch covered by a later, full patch; everything
+    under a full occluder), at most one of these is partial: one occluder
+    silhouette, or any number of patches that do not overlap one another
+    in (s, t). Where it does not apply, ``valid`` is False, and the caller
+    must leave the footprint out of a fit; ``radiance`` there is the node
+    average sum_nodes weight L_out(node) (finite, an estimate only).
+    ``valid`` is False where:
+
+    * a ray through a corner or a node of the square misses the receiver
+      plane, or meets it behind the camera (or, with
+      ``receiver_from_pixel``, the homography's w changes sign over the
+      square);
+    * an occluder silhouette and a patch border, two occluder silhouettes,
+      or two overlapping patches are partial in the same footprint;
+    * an occluder or a patch cannot be projected exactly (an occluder
+      vertex at or behind the camera's focal plane, an occluder with
+      vertices on both sides of the receiver plane; a patch corner behind
+      the camera) and the visibility (or patch membership) of the nodes
+      disagrees within the footprint. Where the nodes agree, that item is
+      taken as fully present or absent (node sampling, not exact). An
+      occluder entirely on the far side of the receiver hides nothing; one
+      touching the plane from the camera's side (a box standing on it) is
+      exact.
+
+    Args:
+        scene: the scene (the light is assumed out of the view, as in
+            :func:`pixel_radiance`).
+        camera: the camera; may be None when ``receiver_from_pixel`` is given.
+        x, y: footprint centres [px], broadcastable arrays (pixel centres,
+            or block centres with ``width_px`` = b).
+        width_px: footprint width w [px], > 0, scalar or broadcastable to x.
+        order: Gauss-Legendre nodes per axis (static Python int >= 1).
+        receiver_from_pixel: None (the camera's pose maps pixels to the
+            receiver, and occluders hide what they cover), or a homography
+            (3, 3) from pixel (x, y, 1) to receiver (s, t, 1) [m] (a pixel
+            mapping from fiducials, camera pose unknown): node points come
+            from it, patches are mapped into the image by its inverse, and
+            occluders are assumed not to hide the receiver anywhere.
+
+    Returns:
+        (radiance, valid): the footprint-mean radiance L [W/(m^2 sr)] and
+        the boolean mask of footprints where the exact treatment applies,
+        both of shape broadcast(x, y).shape. Differentiable with respect to
+        every float of the scene (and the camera, the homography, x, y and
+        width_px) almost everywhere.
+
+    Raises:
+        ValueError: if ``order`` is not an int >= 1, or if both ``camera``
+            and ``receiver_from_pixel`` are None.
+    """
+    if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or order < 1:
+        raise ValueError(f"footprint_radiance: order must be an int >= 1, got {order!r}")
+    if camera is None and receiver_from_pixel is None:
+        raise ValueError("footprint_radiance: give a camera or receiver_from_pixel, got neither")
+    receiver = scene.receiver
+    inputs = [receiver.origin, x, y]
+    inputs += [camera.position] if receiver_from_pixel is None else [receiver_from_pixel]
+    dtype = _float_dtype(*inputs)
+    x, y = jnp.broadcast_arrays(jnp.asarray(x, dtype), jnp.asarray(y, dtype))
+    shape = x.shape
+    width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
+    x, y = x.reshape(-1), y.reshape(-1)
+    center = jnp.stack([x, y], axis=-1)  # (N, 2)
+    half = 0.5 * width
+    square_area = width * width
+
+    nodes, node_weights = gauss_legendre(int(order))
+    d = jnp.asarray(nodes - 0.5, dtype)  # node offsets / w, (n,)
+    weights = jnp.asarray(np.outer(node_weights, node_weights), dtype)  # (n, n), [i along x, j along y]
+    node_x = x[:, None, None] + (width[:, None] * d)[:, :, None]  # (N, n, n)
+    node_y = y[:, None, None] + (width[:, None] * d)[:, None, :]
+    node_x, node_y = jnp.broadcast_arrays(node_x, node_y)
+    corners = center[:, None, :] + half[:, None, None] * jnp.asarray(_SQUARE_CORNERS, dtype)  # (N, 4, 2)
+
+    if receiver_from_pixel is None:
+        st, points, hits = pixel_to_receiver(camera, receiver, node_x, node_y)
+        _, _, corner_hits = pixel_to_receiver(camera, receiver, corners[..., 0], corners[..., 1])
+        in_view = jnp.all(corner_hits, axis=-1) & jnp.all(hits, axis=(-2, -1))
+    else:
+        h = jnp.asarray(receiver_from_pixel, dtype)
+        w_center = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+        w_corners = h[2, 0] * corners[..., 0] + h[2, 1] * corners[..., 1] + h[2, 2]
+        st = apply_homography(h, jnp.stack([node_x, node_y], axis=-1))
+        hits = jnp.all(jnp.isfinite(st), axis=-1)
+        in_view = jnp.all(w_corners * w_center[:, None] > 0, axis=-1) & jnp.all(hits, axis=(-2, -1))
+        st = jnp.where(hits[..., None], st, 0.0)
+        points = receiver_points(receiver, st[..., 0], st[..., 1])
+    usable = hits & in_view[:, None, None]
+    points = jnp.where(usable[..., None], points, receiver.origin)  # finite stand-in where a ray misses
+    st = jnp.where(usable[..., None], st, 0.0)
+
+    # The smooth factor: mean and gradient [W/m^2/px] of E over the nodes.
+    e = irradiance(scene, points)  # (N, n, n)
+    e_mean = jnp.sum(weights * e, axis=(-2, -1))
+    second_moment = float(np.sum(node_weights * (nodes - 0.5) ** 2))  # of d, times w^2 in px^2
+    if second_moment > 0:
+        scale = 1.0 / (second_moment * width)
+        gradient = jnp.stack([jnp.sum(weights * d[:, None] * e, axis=(-2, -1)) * scale,
+                              jnp.sum(weights * d[None, :] * e, axis=(-2, -1)) * scale], axis=-1)
+    else:
+        gradient = jnp.zeros_like(center)
+
+    def linear_mean(centroid):
+        """The linear model of E at a region's centroid [W/m^2]."""
+        return e_mean + jnp.sum(gradient * (centroid - center), axis=-1)
+
+    # Node quantities: the albedo, the hiding of each occluder, the fallback average.
+    rho_nodes = jnp.broadcast_to(receiver.albedo, e.shape).astype(e.dtype)
+    patch_count = receiver.patch_albedos.shape[0]
+    inside_nodes = []
+    for k in range(patch_count):
+        inside = jnp.all(jnp.abs(st - receiver.patch_centers[k]) <= 0.5 * receiver.patch_sizes[k], axis=-1)
+        inside_nodes.append(inside)
+        rho_nodes = jnp.where(inside, receiver.patch_albedos[k], rho_nodes)
+    occluders = tuple(scene.occluders) if receiver_from_pixel is None else ()
+    hidden_nodes = []
+    if occluders:
+        origin = jnp.broadcast_to(camera.position, points.shape)
+        hidden_nodes = [~visible((occluder,), origin, points) for occluder in occluders]
+    seen = usable
+    for hidden in hidden_nodes:
+        seen = seen & ~hidden
+    node_average = jnp.sum(weights * jnp.where(seen, rho_nodes * e, 0.0), axis=(-2, -1)) / jnp.pi
+
+    # Patches: exact coverage in the image, node membership where a patch cannot be projected.
+    full_patch, partial_patch, region_area, region_centroid, fallback_mixed = [], [], [], [], []
+    if patch_count:
+        corners_st = _patch_corners(receiver)  # (P, 4, 2)
+        if receiver_from_pixel is None:
+            corners_px, depth = project(camera, receiver_points(receiver, corners_st[..., 0], corners_st[..., 1]))
+            exact = jnp.broadcast_to(jnp.all(depth > 0, axis=-1)[:, None], (patch_count, x.shape[0]))
+            finite = jnp.all(depth > 0, axis=-1)
+        else:
+            pixel_from_receiver = jnp.linalg.inv(h)
+            mapped = corners_st @ pixel_from_receiver[:, :2].T + pixel_from_receiver[:, 2]  # (P, 4, 3)
+            w_back = mapped[..., 2]
+            finite = jnp.all(w_back != 0, axis=-1)
+            corners_px = mapped[..., :2] / jnp.where(w_back != 0, w_back, 1.0)[..., None]
+            exact = jnp.all(w_back[:, None, :] * w_center[None, :, None] > 0, axis=-1)  # (P, N)
+        corners_px = jnp.where(finite[:, None, None], corners_px, 0.0)
+        for k in range(patch_count):
+            area_k, centroid_k = square_overlap(corners_px[k], center, half)
+            tol = _coverage_tolerance(corners_px[k], center, half, square_area)
+            all_in = jnp.all(inside_nodes[k], axis=(-2, -1))
+            any_in = jnp.any(inside_nodes[k], axis=(-2, -1))
+            full = jnp.where(exact[k], area_k >= square_area - tol, all_in)
+            empty = jnp.where(exact[k], area_k <= tol, ~any_in)
+            full_patch.append(full)
+            partial_patch.append(~full & ~empty)
+            region_area.append(jnp.where(exact[k], area_k, jnp.where(all_in, square_area, 0.0)))
+            region_centroid.append(jnp.where(exact[k][:, None], centroid_k, center))
+            fallback_mixed.append(~exact[k] & ~full & ~empty)
+
+    rho_base = jnp.broadcast_to(receiver.albedo, x.shape).astype(dtype)
+    top = jnp.full(x.shape, -1)
+    for k in range(patch_count):
+        rho_base = jnp.where(full_patch[k], receiver.patch_albedos[k], rho_base)
+        top = jnp.where(full_patch[k], k, top)
+    patch_term = jnp.zeros_like(e_mean)
+    partial_patches = jnp.zeros(x.shape, jnp.int32)
+    conflict = jnp.zeros(x.shape, bool)
+    relevant = []
+    for k in range(patch_count):
+        relevant_k = partial_patch[k] & (top < k)
+        relevant.append(relevant_k)
+        term = (receiver.patch_albedos[k] - rho_base) * region_area[k] * linear_mean(region_centroid[k])
+        patch_term = patch_term + jnp.where(relevant_k & ~fallback_mixed[k], term, 0.0)
+        partial_patches = partial_patches + relevant_k.astype(jnp.int32)
+        conflict = conflict | (relevant_k & fallback_mixed[k])
+        for i in range(k):
+            conflict = conflict | (relevant[i] & relevant_k & _patches_overlap(receiver, i, k))
+
+    # Occluders (camera mapping only): exact silhouettes, node visibility where they cannot be projected.
+    hidden_full = jnp.zeros(x.shape, bool)
+    partial_occluders = jnp.zeros(x.shape, jnp.int32)
+    occluder_term = jnp.zeros_like(e_mean)
+    if occluders:
+        camera_side = jnp.dot(receiver.normal, camera.position - receiver.origin)
+        side_sign = jnp.where(camera_side >= 0, 1.0, -1.0).astype(dtype)
+    for occluder, hidden in zip(occluders, hidden_nodes):
+        pieces = occluder_pieces(occluder)
+        vertices = jnp.concatenate([piece.vertices for piece in pieces], axis=0)
+        vertices_px, depth = project(camera, vertices)
+        heights = side_sign * ((vertices - receiver.origin) @ receiver.normal)
+        exact = (camera_side != 0) & jnp.all(depth > 0) & jnp.all(heights >= 0)
+        beyond = jnp.all(heights < 0)
+        area_o = jnp.zeros_like(e_mean)
+        moment_o = jnp.zeros_like(center)
+        for piece in pieces:
+            piece_px, _ = project(camera, piece.vertices)
+            piece_px = jnp.where(exact, piece_px, 0.0)
+            area_p, centroid_p = square_overlap(piece_px, center, half)
+            if piece.one_sided:
+                facing = jnp.dot(piece.normal, camera.position - piece.vertices[0]) > 0
+                area_p = jnp.where(facing, area_p, 0.0)
+            area_o = area_o + area_p
+            moment_o = moment_o + area_p[:, None] * centroid_p
+        nonempty = area_o != 0
+        centroid_o = jnp.where(nonempty[:, None], moment_o / jnp.where(nonempty, area_o, 1.0)[:, None], center)
+        tol = _coverage_tolerance(jnp.where(exact, vertices_px, 0.0), center, half, square_area)
+        all_hidden = jnp.all(hidden, axis=(-2, -1))
+        any_hidden = jnp.any(hidden, axis=(-2, -1))
+        full = jnp.where(exact, area_o >= square_area - tol, ~beyond & all_hidden)
+        partial = exact & ~full & (area_o > tol)
+        mixed = ~exact & ~beyond & any_hidden & ~all_hidden
+        hidden_full = hidden_full | full
+        partial_occluders = partial_occluders + partial.astype(jnp.int32)
+        conflict = conflict | mixed
+        occluder_term = occluder_term + jnp.where(partial, rho_base * area_o * linear_mean(centroid_o), 0.0)
+
+    conflict = conflict | (partial_occluders >= 2) | ((partial_occluders >= 1) & (partial_patches >= 1))
+    valid = in_view & (hidden_full | ~conflict)
+    exact_value = (rho_base * e_mean + (patch_term - occluder_term) / square_area) / jnp.pi
+    exact_value = jnp.where(hidden_full, 0.0, exact_value)
+    value = jnp.where(valid, exact_value, node_average)
+    return value.reshape(shape), valid.reshape(shape)
