@@ -7,7 +7,10 @@ L = DN g / (k_c a t) of every usable value within a small radius (of every
 frame of the pose) is fitted by a weighted quadratic surface in (s, t); its
 constant term is the value at the target, free of the surface's curvature,
 with its standard error from the sensor's noise model (a second pass
-weights by the first pass's prediction, not the noisy values).
+weights by the first pass's prediction, not the noisy values). Where the
+light's size is known or fitted and the quadratic's bias on the exact
+model's noise-free shape exceeds QUADRATIC_BIAS_SIGMA of its standard
+error, the exact shape scaled by one fitted factor is used instead.
 
 * **Inverse square** (a ``light_distance`` series with the base pose): the
   exact finite-source model, rho E = A E_1(d; k) with E_1 the renderer's
@@ -27,8 +30,14 @@ weights by the first pass's prediction, not the noisy values).
   pose): rho E = E_0 cos^m(theta) is fitted (theta the angle of incidence at
   the target, or of emission at the light), and compared with the same fit
   of the exact model (m_physics: 1 for a tilted receiver while the whole
-  light stays above its horizon, the light vector's cosine law; near 1 for
-  a tilted light).
+  light stays above its horizon, the light vector's cosine law; below 1 for
+  a tilted light in the near field). The light's size comes from
+  capture.json, the distance series, or, for a light tilt with neither, the
+  tilt series itself (:func:`tilt_size_fit`): then the pull is the
+  likelihood-ratio pull of a Lambertian emitter against one with a free
+  cosine exponent mu, and the check is *inconclusive* where the data depart
+  from the point-source law (|m - 1| > 3 sigma_m) but the size is not
+  determined independently of mu (3 sigma(m_physics) > |m - 1|).
 
 A violation is flagged when data and physics disagree by more than
 VIOLATION_SIGMA standard errors: n against 2, m against m_physics, or the
@@ -64,7 +73,12 @@ VIOLATION_P = 2.0 * scipy.stats.norm.sf(VIOLATION_SIGMA)  # two-sided 3-sigma ta
 REGION_FRACTION = 0.1  # [1]: default region radius over the light's distance to the target
 PATCH_MARGIN = 0.9  # [1]: the region stays within this fraction of the distance to a patch border
 MIN_REGION_VALUES = 12  # a quadratic surface has 6 coefficients
+SHAPE_CHUNK = 64  # receiver points per call of the exact shape's renderer
+QUADRATIC_BIAS_SIGMA = 0.1  # [standard errors]: a larger bias of the quadratic on the exact shape: use the shape
 SIZE_RESOLVED_LIMIT = 0.3  # [1]: a fitted size with a larger relative error is unresolved (point limit)
+SIZE_RANGE = (1e-3, 10.0)  # [1]: bounds of a tilt series' size fit, the light's largest dimension over its distance
+SIZE_GRID = 25  # log-spaced start points of a tilt series' size fit over SIZE_RANGE
+DERIVATIVE_STEP = 1e-4  # [1]: central-difference step in the log of the size factor
 CURVE_POINTS = 200
 SERIES_KINDS = ("light_distance", "light_tilt", "receiver_tilt")
 
@@ -84,7 +98,11 @@ class PoseValue:
         value: rho E [W/m^2].
         standard_error: its standard error [W/m^2].
         values: usable values fitted around the target.
-        reduced_chi2: of the quadratic surface (about 1 where it describes the data).
+        reduced_chi2: of the fitted surface (about 1 where it describes the data).
+        method: "quadratic" (the local quadratic surface's constant term) or "exact_shape" (the exact
+            model's shape over the region scaled by one fitted factor).
+        quadratic_bias: the quadratic's bias on the exact model's noise-free shape, in standard
+            errors (None where the exact shape was not available: the size unknown).
     """
 
     pose: int
@@ -94,6 +112,8 @@ class PoseValue:
     standard_error: float
     values: int
     reduced_chi2: float
+    method: str = "quadratic"
+    quadratic_bias: float | None = None
 
 
 # --- the value at the target --------------------------------------------------------------------
@@ -161,49 +181,144 @@ def world_point(scene, st) -> np.ndarray:
     return origin + st[..., :1] * u + st[..., 1:] * np.cross(normal, u)
 
 
-def pose_value(capture: Capture, pose: int, st, target, radius: float, seen) -> tuple[float, float, int, float]:
-    """(rho E, standard error, values used, reduced chi^2) at ``target`` from the frames of ``pose``.
+def quadratic_design(offset) -> np.ndarray:
+    """The quadratic surface's design matrix, (N, 6): 1, ds, dt, ds^2, ds dt, dt^2 of ``offset`` (N, 2)
+    [1] (receiver offsets from the target over the region's radius); its value at the target is the
+    first coefficient."""
+    ds, dt = offset[:, 0], offset[:, 1]
+    return np.stack([np.ones_like(ds), ds, dt, ds * ds, ds * dt, dt * dt], axis=1)
+
+
+QUADRATIC_TARGET = np.eye(6)[0]  # the quadratic's value at the target (offset 0)
+
+
+def region_fit(design, target_row, radiance, sigma_of) -> tuple[float, float, float, np.ndarray]:
+    """Weighted least squares radiance = design @ c in two passes, the second weighted by the first
+    pass's prediction (not the noisy values: no Neyman bias).
 
     Args:
-        capture: the capture.
-        pose: the pose index.
-        st: receiver (s, t) [m] of every value in this pose, (ny, nx, 2), NaN where none.
-        target: (s, t) [m] of the target.
-        radius: region radius [m].
-        seen: (ny, nx) bool, values whose view of the receiver is clear.
+        design: (N, P) the model's columns at the values.
+        target_row: (P,) the model's row at the target: the value there is target_row @ c.
+        radiance: (N,) measured radiance L [W/(m^2 sr)].
+        sigma_of: maps a predicted (or measured) radiance (N,) to its standard deviation (N,).
+
+    Returns:
+        (L at the target, its standard error, chi^2, the final pass's sigma (N,)).
     """
+    sigma = sigma_of(radiance)
+    for _ in range(2):
+        weighted = design / sigma[:, None]
+        coefficients, *_ = np.linalg.lstsq(weighted, radiance / sigma, rcond=None)
+        prediction = design @ coefficients
+        final_sigma, sigma = sigma, sigma_of(prediction)
+    covariance = np.linalg.inv(weighted.T @ weighted)
+    chi2 = float(np.sum(((radiance - prediction) / final_sigma) ** 2))
+    return (float(target_row @ coefficients), float(np.sqrt(target_row @ covariance @ target_row)), chi2,
+            final_sigma)
+
+
+def quadratic_bias(offset, shape, shape_target, sigma) -> float:
+    """The relative bias [1] of the quadratic surface's value at the target on the noise-free
+    ``shape`` (N,) (the exact model at the values, ``shape_target`` at the target), weighted by
+    ``sigma`` (N,) as the measurement is."""
+    design = quadratic_design(offset) / sigma[:, None]
+    coefficients, *_ = np.linalg.lstsq(design, shape / sigma, rcond=None)
+    return float(coefficients[0] / shape_target - 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """The usable values of one pose within the region around the target.
+
+    Attributes:
+        offset: (N, 2) [1] receiver offsets from the target over the region's radius.
+        st: (N, 2) [m] receiver coordinates.
+        signal: (N,) black-subtracted signal [DN].
+        scale: (N,) radiance per DN [W/(m^2 sr DN)]: g / (k_c a t).
+        sensor: the capture's sensor (its noise model).
+        pixels_per_value: pixels binned into each value.
+    """
+
+    offset: np.ndarray
+    st: np.ndarray
+    signal: np.ndarray
+    scale: np.ndarray
+    sensor: object
+    pixels_per_value: int
+
+    def sigma_of(self, radiance):
+        """The standard deviation [W/(m^2 sr)] of values whose mean radiance is ``radiance`` (N,)."""
+        return model.noise_sigma(radiance / self.scale, self.sensor, self.pixels_per_value) * self.scale
+
+
+def region_values(capture: Capture, pose: int, st, target, radius: float, seen) -> Region:
+    """The usable values of every frame of ``pose`` whose receiver point lies within ``radius`` [m] of
+    ``target`` (s, t) [m]; ``st``: (ny, nx, 2) [m] every value's receiver point (NaN where none),
+    ``seen``: (ny, nx) bool, values whose view of the receiver is clear."""
     offset = (st - np.asarray(target)) / radius
     near = seen & np.all(np.isfinite(offset), axis=-1) & (np.sum(offset**2, axis=-1) <= 1.0)
     gain = float(capture.sensor.gain)
-    rows, signal, scale = [], [], []
+    offsets, points, signal, scale = [], [], [], []
     for f in np.flatnonzero(capture.pose == pose):
         keep = near & capture.usable[f]
-        ds, dt = offset[keep, 0], offset[keep, 1]
-        rows.append(np.stack([np.ones_like(ds), ds, dt, ds * ds, ds * dt, dt * dt], axis=1))
+        offsets.append(offset[keep])
+        points.append(st[keep])
         signal.append(capture.signal[f][keep])
         scale.append(gain / (capture.response[keep] * capture.exposure_s[f]))  # radiance per DN
-    design, signal, scale = np.concatenate(rows), np.concatenate(signal), np.concatenate(scale)
-    if len(signal) < MIN_REGION_VALUES:
-        raise LawsError(f"pose {pose}: {len(signal)} usable values within {radius:.3g} m of the target "
+    region = Region(np.concatenate(offsets), np.concatenate(points), np.concatenate(signal), np.concatenate(scale),
+                    capture.sensor, capture.pixels_per_value)
+    if len(region.signal) < MIN_REGION_VALUES:
+        raise LawsError(f"pose {pose}: {len(region.signal)} usable values within {radius:.3g} m of the target "
                         f"(s, t) = ({target[0]:.3g}, {target[1]:.3g}) m; {MIN_REGION_VALUES} needed")
-    radiance = signal * scale
-    sigma = model.noise_sigma(signal, capture.sensor, capture.pixels_per_value) * scale
-    weighted = design / sigma[:, None]
-    coefficients, *_ = np.linalg.lstsq(weighted, radiance / sigma, rcond=None)
-    # the second pass weights by the surface's prediction, not the noisy values (no Neyman bias)
-    sigma = model.noise_sigma(design @ coefficients / scale, capture.sensor, capture.pixels_per_value) * scale
-    weighted = design / sigma[:, None]
-    coefficients, *_ = np.linalg.lstsq(weighted, radiance / sigma, rcond=None)
-    covariance = np.linalg.inv(weighted.T @ weighted)
-    chi2 = float(np.sum(((radiance - design @ coefficients) / sigma) ** 2))
-    dof = max(len(signal) - design.shape[1], 1)
-    return math.pi * float(coefficients[0]), math.pi * float(np.sqrt(covariance[0, 0])), len(signal), chi2 / dof
+    return region
+
+
+def local_value(region: Region, radiance, target, shape=None,
+                method: str | None = None) -> tuple[float, float, float, str, float | None]:
+    """The receiver radiance at ``target`` from the region's values ``radiance`` (N,) [W/(m^2 sr)]:
+    (L [W/(m^2 sr)], standard error, reduced chi^2, method, the quadratic's predicted bias [standard
+    errors] or None).
+
+    The quadratic surface is used unless the exact model's shape is given and the quadratic's bias on
+    it exceeds QUADRATIC_BIAS_SIGMA of its standard error: then the exact shape, scaled by one fitted
+    factor (method "exact_shape").
+
+    Args:
+        region: from :func:`region_values`.
+        radiance: the values' radiance (the measured one, or any other of the same points).
+        target: (s, t) [m] of the target.
+        shape: None, or a function mapping receiver (s, t) [m] (N, 2) to the exact model's irradiance
+            there (N,) (any unit: only its shape matters), e.g. :func:`exact_shape`.
+        method: "quadratic" or "exact_shape" to force one (the latter needs ``shape``); None: the rule.
+    """
+    design = quadratic_design(region.offset)
+    value, error, chi2, sigma = region_fit(design, QUADRATIC_TARGET, radiance, region.sigma_of)
+    chosen, bias_sigma, dof = "quadratic", None, len(radiance) - design.shape[1]
+    if shape is not None:
+        exact = np.asarray(shape(np.concatenate([np.asarray(target, np.float64)[None], region.st])), np.float64)
+        exact_target, exact = exact[0], exact[1:]
+        bias_sigma = quadratic_bias(region.offset, exact, exact_target, sigma) * value / error
+        if method == "exact_shape" or (method is None and abs(bias_sigma) > QUADRATIC_BIAS_SIGMA):
+            chosen, dof = "exact_shape", len(radiance) - 1
+            value, error, chi2, _ = region_fit(exact[:, None], np.array([exact_target]), radiance, region.sigma_of)
+    return value, error, chi2 / max(dof, 1), chosen, bias_sigma
+
+
+def pose_value(capture: Capture, pose: int, st, target, radius: float, seen,
+               shape=None) -> tuple[float, float, int, float, str, float | None]:
+    """rho E at ``target`` from the frames of ``pose`` (see :func:`region_values` and
+    :func:`local_value`): (rho E [W/m^2], standard error [W/m^2], values used, reduced chi^2, method,
+    the quadratic's predicted bias [standard errors] or None)."""
+    region = region_values(capture, pose, st, target, radius, seen)
+    value, error, reduced, method, bias = local_value(region, region.signal * region.scale, target, shape)
+    return math.pi * value, math.pi * error, len(region.signal), reduced, method, bias
 
 
 def measure(capture: Capture, target=None, radius_m: float | None = None,
-            scenes=None) -> tuple[list[PoseValue], dict]:
+            scenes=None, factor: float | None = None) -> tuple[list[PoseValue], dict]:
     """rho E at the target in every pose of the capture (``scenes``: each pose's scene, default
-    :func:`fit.fitter.scenes_from_capture`).
+    :func:`fit.fitter.scenes_from_capture`; ``factor``: the light's size factor for the exact
+    model's shape (see :func:`pose_value`), None: the quadratic surface only).
 
     Returns:
         (values, target): one :class:`PoseValue` per pose, and the target's
@@ -221,12 +336,33 @@ def measure(capture: Capture, target=None, radius_m: float | None = None,
     values = []
     for p, (scene, document) in enumerate(zip(scenes, capture.document["poses"])):
         seen = _clear_view(capture, scene, coordinates[p])
-        value, error, count, reduced = pose_value(capture, p, coordinates[p], st0, radius, seen)
+        shape = None if factor is None else exact_shape(scene, factor)
+        value, error, count, reduced, method, bias = pose_value(capture, p, coordinates[p], st0, radius, seen, shape)
         values.append(PoseValue(p, document.get("series", "base"), document.get("value"), value, error, count,
-                                reduced))
+                                reduced, method, bias))
     unknown_albedo = "receiver.albedo" in capture.unknown and not _in_known_patch(capture, st0)
     albedo = None if unknown_albedo else albedo_at(base, st0)
     return values, {"receiver_st_m": st0.tolist(), "radius_m": radius, "albedo": albedo}
+
+
+def exact_shape(scene, factor: float):
+    """The function mapping receiver (s, t) [m] (N, 2) to E [W/m^2] per unit radiance of the light
+    (size times ``factor``) there, occluders included (the exact model's shape over a region)."""
+    unit = scaled_light(scene, factor)
+
+    def shape(st):
+        points = world_point(scene, st)
+        padded = -(-len(points) // SHAPE_CHUNK) * SHAPE_CHUNK  # fixed-size chunks: one compilation
+        points = np.concatenate([points, np.repeat(points[:1], padded - len(points), axis=0)])
+        return np.concatenate([np.asarray(_irradiance_points(unit, jnp.asarray(chunk)))
+                               for chunk in np.split(points, padded // SHAPE_CHUNK)])[:len(st)]
+
+    return shape
+
+
+@jax.jit
+def _irradiance_points(scene, points):
+    return render.irradiance(scene, points)
 
 
 def _in_known_patch(capture, st) -> bool:
@@ -252,11 +388,6 @@ def _visible(occluders, origin, points):
 
 
 # --- the exact finite-source model --------------------------------------------------------------
-
-
-@jax.jit
-def _irradiance_at(scene, point):
-    return render.irradiance(scene, point[None])[0]
 
 
 def scaled_light(scene, factor: float):
@@ -316,7 +447,8 @@ def geometry(scene, point) -> tuple[float, float, float]:
 
 def unit_irradiance(scene, point, factor: float) -> float:
     """E [W/m^2] at ``point`` per unit radiance of the light (size times ``factor``)."""
-    return float(_irradiance_at(scaled_light(scene, factor), jnp.asarray(point)))
+    points = jnp.broadcast_to(jnp.asarray(point), (SHAPE_CHUNK, 3))  # the exact shape's compilation
+    return float(_irradiance_points(scaled_light(scene, factor), points)[0])
 
 
 def point_limit(scene, point, factor: float) -> float:
@@ -496,12 +628,95 @@ def inverse_square_check(scenes, points, poses, values, sigma, fit_size: bool) -
     return check, factor, source["factor_error"]
 
 
+def tilt_size_fit(scenes, points, values, sigma, cosines) -> dict:
+    """The light's size factor k from a light-tilt series itself (the base pose first), fitted twice in
+    logs (weights the values' relative errors), k within SIZE_RANGE:
+
+    * Lambertian: log rho E = a + log E_1(theta; k), a and k free;
+    * free emitter: log rho E = a + log E_1(theta; k) + (mu - 1) log cos theta, a, k and the
+      emitter's cosine exponent mu free (a Lambertian emitter: mu = 1).
+
+    Returns:
+        {"factor": k of the Lambertian fit, "chi2_lambertian", "factor_free", "chi2_free", "mu",
+        "mu_error", "log_factor_error" (k's standard error in its log, the free fit's: the size's
+        uncertainty when the emitter's law is not presumed), "correlation" (of log k and mu there)}.
+    """
+    log_values, relative_error = np.log(values), sigma / values
+    log_cosines = np.log(cosines)
+    distance = geometry(scenes[0], points[0])[0]
+    dimension = largest_dimension(scenes[0])
+    bounds = np.log(np.asarray(SIZE_RANGE) * distance / dimension)
+    cache = {}
+
+    def log_curve(log_factor):
+        if log_factor not in cache:
+            cache[log_factor] = np.log([unit_irradiance(s, x, math.exp(log_factor)) for s, x in zip(scenes, points)])
+        return cache[log_factor]
+
+    def chi2_lambertian(log_factor):
+        residual = log_values - log_curve(log_factor)
+        w = 1.0 / relative_error**2
+        return float(np.sum(w * (residual - np.sum(w * residual) / np.sum(w)) ** 2))
+
+    def chi2_free(log_factor):
+        return weighted_line(log_cosines, log_values - log_curve(log_factor), relative_error)[2]
+
+    grid = np.linspace(*bounds, SIZE_GRID)
+
+    def minimum(chi2, start=None):
+        """The global minimum of chi2 over the grid (``start`` None), or the local one reached by
+        descending the grid from the point nearest ``start``; refined between its grid neighbours."""
+        values_on_grid = np.array([chi2(g) for g in grid])
+        if start is None:
+            best = int(np.argmin(values_on_grid))
+        else:
+            best = int(np.argmin(np.abs(grid - start)))
+            while True:
+                neighbours = [k for k in (best - 1, best + 1) if 0 <= k < SIZE_GRID]
+                step = min(neighbours, key=lambda k: values_on_grid[k])
+                if values_on_grid[step] >= values_on_grid[best]:
+                    break
+                best = step
+        low, high = grid[max(best - 1, 0)], grid[min(best + 1, SIZE_GRID - 1)]
+        solution = scipy.optimize.minimize_scalar(chi2, bounds=(low, high), method="bounded",
+                                                  options={"xatol": 1e-7})
+        if solution.fun < values_on_grid[best]:
+            return float(solution.x), float(solution.fun)
+        return float(grid[best]), float(values_on_grid[best])
+
+    log_factor, chi2_0 = minimum(chi2_lambertian)
+    result = {"factor": math.exp(log_factor), "chi2_lambertian": chi2_0}
+    if len(values) < 3:  # the free emitter fits any two poses exactly: nothing separates k from mu
+        return {**result, "factor_free": None, "chi2_free": 0.0, "mu": None, "mu_error": math.inf,
+                "log_factor_error": math.inf, "correlation": None}
+    log_free, chi2_1 = minimum(chi2_free, start=log_factor)  # the Lambertian fit's basin
+    (_, slope), _, _ = weighted_line(log_cosines, log_values - log_curve(log_free), relative_error)
+    derivative = (log_curve(log_free + DERIVATIVE_STEP) - log_curve(log_free - DERIVATIVE_STEP)) / (2 * DERIVATIVE_STEP)
+    jacobian = np.stack([np.ones_like(log_values), log_cosines, derivative], axis=1) / relative_error[:, None]
+    try:
+        covariance = np.linalg.inv(jacobian.T @ jacobian)
+    except np.linalg.LinAlgError:  # an exact size-exponent degeneracy
+        covariance = np.full((3, 3), np.inf)
+    mu_error, log_factor_error = float(np.sqrt(covariance[1, 1])), float(np.sqrt(covariance[2, 2]))
+    correlation = (float(covariance[1, 2] / (mu_error * log_factor_error))
+                   if np.isfinite(mu_error * log_factor_error) else None)
+    return {**result, "factor_free": math.exp(log_free), "chi2_free": min(chi2_1, chi2_0), "mu": float(1.0 + slope),
+            "mu_error": mu_error, "log_factor_error": log_factor_error, "correlation": correlation}
+
+
 def cosine_check(kind: str, scenes, points, poses, values, sigma, factor: float | None,
-                 factor_error: float = 0.0) -> dict:
+                 factor_error: float = 0.0, size_source: str | None = None) -> dict:
     """The cosine-law check of one tilt series (``kind`` "receiver_tilt" or "light_tilt") with the base
-    pose first; ``factor``: the light's size factor for the exact model (None: the size is unknown,
-    the point-source limit stands in for it), ``factor_error`` its standard error (propagated into
-    m_physics)."""
+    pose first (see docs/laws.md).
+
+    Args:
+        factor: the light's size factor for the exact model; None: the size is unknown: a light tilt
+            fits it from the series itself (:func:`tilt_size_fit`, size_source "tilt_series"), a
+            receiver tilt takes the point-source limit (its m_physics is 1 whatever the size).
+        factor_error: the factor's standard error (propagated into m_physics).
+        size_source: where ``factor`` comes from, "capture" or "distance_series" (written to
+            LAWS.json); default "capture" with a factor.
+    """
     which = 1 if kind == "receiver_tilt" else 2
     cosines = np.array([geometry(s, x)[which] for s, x in zip(scenes, points)])
     if np.any(cosines <= 0):
@@ -519,34 +734,68 @@ def cosine_check(kind: str, scenes, points, poses, values, sigma, factor: float 
     def physics_exponent(curve):
         return float(weighted_line(np.log(cosines), np.log(curve), relative_error)[0][1])
 
+    tilt_fit = None
+    if factor is None and kind == "light_tilt":
+        size_source = "tilt_series"
+        tilt_fit = tilt_size_fit(scenes, points, values, sigma, cosines)
+        factor = tilt_fit["factor"]
+    elif factor is None:
+        size_source = "none"
+    else:
+        size_source = size_source or "capture"
     exact = exact_values(factor)
     m_physics = physics_exponent(exact)
     m_physics_error = 0.0  # from the size's uncertainty (the near-field exact curve depends on it)
-    if factor is not None and factor_error > 0:
+    if tilt_fit is not None:
+        slope = (physics_exponent(exact_values(factor * math.exp(DERIVATIVE_STEP)))
+                 - physics_exponent(exact_values(factor * math.exp(-DERIVATIVE_STEP)))) / (2 * DERIVATIVE_STEP)
+        m_physics_error = abs(slope) * tilt_fit["log_factor_error"] if slope != 0 else 0.0
+        factor_error = factor * tilt_fit["log_factor_error"]
+    elif factor is not None and factor_error > 0:
         m_physics_error = abs(physics_exponent(exact_values(factor + factor_error)) - m_physics)
     physics_scale = linear_scale(values, sigma, exact)
     lambert_scale = linear_scale(values, sigma, cosines)
     pull_physics = (values - physics_scale * exact) / sigma
     pull_lambert = (values - lambert_scale * cosines) / sigma
     physics_chi2 = float(np.sum(pull_physics**2))
-    dof = len(values) - 1
+    dof = len(values) - (2 if tilt_fit is not None else 1)
     p_value = float(scipy.stats.chi2.sf(physics_chi2, max(dof, 1)))
-    pull = (m - m_physics) / math.hypot(m_error, m_physics_error)
+    if tilt_fit is not None:  # m and m_physics come from the same data: the likelihood-ratio pull of mu = 1
+        direction = math.copysign(1.0, (tilt_fit["mu"] if tilt_fit["mu"] is not None else m) - 1.0)
+        pull = direction * math.sqrt(max(tilt_fit["chi2_lambertian"] - tilt_fit["chi2_free"], 0.0))
+    else:
+        pull = (m - m_physics) / math.hypot(m_error, m_physics_error)
     problems = []
     if abs(pull) > VIOLATION_SIGMA:
         problems.append(f"the exponent m = {m:.4f} +- {m_error:.2g} differs from the physics' "
-                        f"{m_physics:.4f} +- {m_physics_error:.2g} by {abs(pull):.1f} standard errors")
-    if p_value < VIOLATION_P:
+                        f"{m_physics:.4f} +- {m_physics_error:.2g} by {abs(pull):.1f} standard errors"
+                        + (" (no Lambertian light of any size explains it)" if tilt_fit is not None else ""))
+    if dof > 0 and p_value < VIOLATION_P:
         problems.append(f"the data depart from the exact model (chi^2 = {physics_chi2:.1f} for {dof} degrees "
                         f"of freedom)")
+    departure = abs(m - 1.0)
+    inconclusive = (not problems and tilt_fit is not None and departure > VIOLATION_SIGMA * m_error
+                    and m_physics_error * VIOLATION_SIGMA > departure)
     what = "receiver (angle of incidence)" if kind == "receiver_tilt" else "light (angle of emission)"
+    size = _size_text(scenes[0], factor, factor_error)
     if problems:
+        outcome = "violation"
         hint = (" (a non-Lambertian receiver, or uncorrected vignetting?)" if kind == "receiver_tilt"
                 else " (a non-Lambertian emitter?)")
         verdict = f"Cosine law FAILED for the tilted {what}: " + "; ".join(problems) + hint + "."
+    elif inconclusive:
+        outcome = "inconclusive"
+        verdict = (f"Cosine law inconclusive for the tilted {what}: m = {m:.4f} +- {m_error:.2g} departs from "
+                   f"the point-source 1 by {departure / m_error:.1f} standard errors, as a Lambertian light of "
+                   f"the size fitted to this series ({size}: physics {m_physics:.4f} +- {m_physics_error:.2g}) "
+                   f"would, but the series cannot tell that near-field effect from a non-Lambertian emitter "
+                   f"(the size's uncertainty, with the emitter's exponent free, spans more than a third of "
+                   f"|m - 1|): give the light's size in capture.json or add a light_distance series.")
     else:
+        outcome = "pass"
         verdict = (f"Lambert's cosine law holds for the tilted {what}: m = {m:.4f} +- {m_error:.2g} "
-                   f"(physics {m_physics:.4f} +- {m_physics_error:.2g}).")
+                   f"(physics {m_physics:.4f} +- {m_physics_error:.2g}"
+                   + (f", light size {size} fitted to this series" if tilt_fit is not None else "") + ").")
     grid = np.linspace(0.0, float(angles.max()) * 1.05, CURVE_POINTS)
     e0 = math.exp(a)
     order = np.argsort(angles)
@@ -555,6 +804,11 @@ def cosine_check(kind: str, scenes, points, poses, values, sigma, factor: float 
                    "deviation_from_lambert": float(values[k] / (lambert_scale * cosines[k]) - 1.0),
                    "pull_lambert": float(pull_lambert[k]), "pull_physics": float(pull_physics[k])}
                   for k, p in enumerate(poses)]
+    emitter = None
+    if tilt_fit is not None:
+        emitter = {"mu": tilt_fit["mu"], "standard_error": tilt_fit["mu_error"],
+                   "size_correlation": tilt_fit["correlation"], "chi2_lambertian": tilt_fit["chi2_lambertian"],
+                   "chi2_free": tilt_fit["chi2_free"]}
     return {"series": kind, "points": points_out, "m": float(m), "standard_error": m_error,
             "m_physics": float(m_physics), "m_physics_standard_error": m_physics_error, "pull": float(pull), "chi2": chi2, "physics_chi2": physics_chi2,
             "dof": dof, "p_value": p_value,
@@ -562,7 +816,21 @@ def cosine_check(kind: str, scenes, points, poses, values, sigma, factor: float 
                        "cosine_power": (e0 * np.cos(np.radians(grid)) ** m).tolist(),
                        "physics_angle_deg": angles[order].tolist(),
                        "physics": (physics_scale * exact[order]).tolist()},
-            "violation": bool(problems), "verdict": verdict}
+            "size_source": size_source,
+            "light_size": None if factor is None else _light_size_entry(scenes[0], factor, factor_error),
+            "emitter_exponent": emitter,
+            "violation": bool(problems), "outcome": outcome, "verdict": verdict}
+
+
+def _size_text(scene, factor, factor_error) -> str:
+    if factor is None:
+        return "unknown"
+    entry = _light_size_entry(scene, factor, factor_error)
+    if entry["shape"] == "rect":
+        return "{:.3g} x {:.3g} m +- {:.2g}".format(*entry["size_m"], entry["size_standard_error_m"][0])
+    if entry["shape"] == "disk":
+        return f"radius {entry['radius_m']:.3g} +- {entry['radius_standard_error_m']:.2g} m"
+    return f"scale {factor:.3g} +- {factor_error:.2g}"
 
 
 def check_laws(capture: Capture, target=None, radius_m: float | None = None, progress=None) -> dict:
@@ -580,32 +848,57 @@ def check_laws(capture: Capture, target=None, radius_m: float | None = None, pro
                         f"capture.json's poses: nothing to check")
     say(f"measuring rho E at the target in {len(kinds)} poses")
     scenes = scenes_from_capture(capture)
-    values, target_entry = measure(capture, target, radius_m, scenes)
+    fit_size = any(name in capture.unknown for name in ("light.size", "light.radius"))
+    values, target_entry = measure(capture, target, radius_m, scenes, factor=None if fit_size else 1.0)
     st = np.asarray(target_entry["receiver_st_m"])
     points = [world_point(s, st) for s in scenes]
-    fit_size = any(name in capture.unknown for name in ("light.size", "light.radius"))
 
     def series(kind):
         index = [0] + [p for p, k in enumerate(kinds) if k == kind]
         return (index, [scenes[p] for p in index], [points[p] for p in index],
                 np.array([values[p].value for p in index]), np.array([values[p].standard_error for p in index]))
 
+    if fit_size:  # the size from the quadratic's values, then every value again with the exact shape
+        shape_factor = _shape_factor(present, series)
+        if shape_factor is not None:
+            say("measuring rho E again with the exact model's shape at the fitted size")
+            values, _ = measure(capture, st, target_entry["radius_m"], scenes, factor=shape_factor)
+
     document = {"format_version": FORMAT_VERSION, "kind": KIND, "capture": str(capture.directory),
                 "quantity": "rho_E", "unit": "W/m^2", "target": target_entry,
                 "poses": [dataclasses.asdict(v) for v in values], "inverse_square": None, "cosine": []}
-    factor, factor_error = (None if fit_size else 1.0), 0.0
+    factor, factor_error, size_source = (None if fit_size else 1.0), 0.0, "capture"
     if "light_distance" in present:
         say("inverse-square check: fitting the exact finite-source model")
         index, s, x, v, e = series("light_distance")
         check, fitted, fitted_error = inverse_square_check(s, x, index, v, e, fit_size)
+        check["outcome"] = "violation" if check["violation"] else "pass"
         document["inverse_square"] = check
-        if check["finite_source"]["size_resolved"]:
-            factor, factor_error = fitted, fitted_error
+        if fit_size and check["finite_source"]["size_resolved"]:
+            factor, factor_error, size_source = fitted, fitted_error, "distance_series"
     for kind in ("receiver_tilt", "light_tilt"):
         if kind in present:
             say(f"cosine check: {kind}")
             index, s, x, v, e = series(kind)
-            document["cosine"].append(cosine_check(kind, s, x, index, v, e, factor, factor_error))
+            document["cosine"].append(cosine_check(kind, s, x, index, v, e, factor, factor_error, size_source))
     checks = ([document["inverse_square"]] if document["inverse_square"] else []) + document["cosine"]
     document["violations"] = [c["verdict"] for c in checks if c["violation"]]
+    document["inconclusive"] = [c["verdict"] for c in checks if c["outcome"] == "inconclusive"]
     return document
+
+
+def _shape_factor(present, series) -> float | None:
+    """The light's size factor for the exact shape when capture.json leaves the size unknown: from the
+    distance series (when it resolves the size), else from a light-tilt series (Lambertian fit);
+    None without either."""
+    if "light_distance" in present:
+        _, s, x, v, e = series("light_distance")
+        source = finite_source_fit(s, x, v, e, fit_size=True)
+        if source["factor_error"] <= SIZE_RESOLVED_LIMIT * source["factor"]:
+            return source["factor"]
+    if "light_tilt" in present:
+        _, s, x, v, e = series("light_tilt")
+        cosines = np.array([geometry(scene, point)[2] for scene, point in zip(s, x)])
+        if np.all(cosines > 0):
+            return tilt_size_fit(s, x, v, e, cosines)["factor"]
+    return None
