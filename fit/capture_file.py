@@ -1,10 +1,11 @@
 """Load a capture directory: capture.json, the frames (DNG through rawpy, TIFF, NPZ) and pixel masks.
 
 The raw values stay raw: per frame, the DN of every pixel, the black level
-subtracted per CFA channel, with masks for clipped pixels (at or near the
-white level) and for hot pixels (a signal that does not scale with the
-exposure time). No HDR merge: the fitter weights every unmasked pixel of
-every frame by the sensor's noise model.
+subtracted per CFA channel (and, with dark frames, the population's median
+dark signal at the frame's exposure), with masks for clipped pixels (at or
+near the white level) and for hot pixels (a dark signal far above the
+population's: :mod:`fit.dark`). No HDR merge: the fitter weights every
+unmasked pixel of every frame by the sensor's noise model.
 
 Every problem is a :class:`CaptureError` with a one-line message naming
 the file or field, the value and the unit. The formats are documented in
@@ -27,11 +28,14 @@ from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiv
 from render.measurement import relative_illumination
 from render.sensor import Sensor
 
+from fit import dark as dark_signal
+
 FORMAT_VERSION = 1
 CAPTURE_FILE = "capture.json"
 SATURATION_MARGIN_DN = 2.0  # DN: values within this of the white level count as clipped
 EXPOSURE_RTOL = 1e-4  # [1]: file and capture.json exposure times must agree this well (files hold float32)
-HOT_PIXEL_Z = 8.0  # [1]: a dark-signal intercept this many standard errors above 0 marks a hot pixel
+MAX_PSF_SIGMA_PX = 8.0  # px: a Gaussian lens PSF wider than this is a defocused capture or a unit mistake
+MAX_PRNU_RMS = 0.1  # [1]: real sensors have 0.003 to 0.015; 10 % is not a calibrated sensor
 PIXEL_MAPPINGS = ("camera", "fiducials")
 MIN_FIDUCIALS = 4  # a homography has 8 degrees of freedom, 2 per correspondence
 RAW_SUFFIXES = (".dng", ".nef", ".cr2", ".cr3", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
@@ -70,6 +74,19 @@ class Capture:
             (a homography per pose from the fiducial correspondences).
         homographies: with "fiducials", each pose's 3 x 3 projective map from
             pixel (x, y) to receiver-plane (s, t) [m], (P, 3, 3); else None.
+        psf_sigma_px: the lens PSF as a Gaussian of this sigma [px, raw
+            pixels, also when binned: the unit of x_px, y_px]; 0 is none.
+        prnu_rms: photo-response non-uniformity [1], the rms of the pixels'
+            relative gain (of one raw pixel, also when binned: like the read
+            noise, it is per pixel; a block of b x b pixels has about
+            prnu_rms / b).
+        dark_offset_dn: with dark frames, d_0 of each value [DN] (its
+            pixels' sum when binned): the intercept of the dark signal
+            d(t) = d_0 + r t, or with a single dark exposure the total dark
+            signal at that exposure; else None.
+        dark_rate_dn_per_s: with dark frames at two or more exposures, r of
+            each value [DN/s]; else None.
+        dark_exposure_s: the distinct dark-frame exposures [s]; () without.
     """
 
     directory: Path
@@ -90,6 +107,27 @@ class Capture:
     binning: int = 1
     pixel_mapping: str = "camera"
     homographies: np.ndarray | None = None
+    psf_sigma_px: float = 0.0
+    prnu_rms: float = 0.0
+    dark_offset_dn: np.ndarray | None = None
+    dark_rate_dn_per_s: np.ndarray | None = None
+    dark_exposure_s: tuple = ()
+
+    def dark_signal_dn(self, exposure_s: float) -> np.ndarray | None:
+        """Each value's dark signal d(t) [DN] at ``exposure_s`` [s] from the dark frames (the raw
+        dark signal, of which the loader subtracted only the population median); None without
+        dark frames.
+
+        Raises:
+            CaptureError: the dark frames do not cover ``exposure_s`` (:meth:`fit.dark.DarkSignal.covers`).
+        """
+        if self.dark_offset_dn is None:
+            return None
+        dark = dark_signal.DarkSignal(self.dark_offset_dn, self.dark_rate_dn_per_s, self.dark_exposure_s,
+                                      np.zeros(self.dark_offset_dn.shape, bool))
+        if not dark.covers(exposure_s):
+            raise CaptureError(_not_covered(exposure_s, dark))
+        return dark.at(exposure_s)
 
     @property
     def usable(self) -> np.ndarray:
@@ -118,11 +156,12 @@ def load_capture(directory, binning: int = 1) -> Capture:
         binning: 1, or an even b: sum b x b blocks of pixels (:func:`binned`).
 
     Raises:
-        CaptureError: a missing or malformed capture.json, a frame that
-            cannot be decoded (truncated or corrupted), a frame whose size,
-            CFA pattern, levels or exposure time disagree with capture.json,
-            a missing exposure time, or a capture in which every pixel is
-            clipped.
+        CaptureError: a missing or malformed capture.json, a frame or dark
+            frame that cannot be decoded (truncated or corrupted), one whose
+            size, CFA pattern, levels or exposure time disagree with
+            capture.json, a missing exposure time, light exposures the dark
+            frames do not cover, optics.psf_sigma_px or sensor.prnu_rms out
+            of range, or a capture in which every pixel is clipped.
     """
     directory = Path(directory)
     document = _document(directory)
@@ -132,6 +171,11 @@ def load_capture(directory, binning: int = 1) -> Capture:
     if pattern not in CFA_PATTERNS:
         raise CaptureError(f"{CAPTURE_FILE}: sensor.cfa_pattern must be one of {', '.join(CFA_PATTERNS)}, got {pattern!r}")
     white = float(sensor_doc["white_level_dn"])
+    psf_sigma = _bounded(document["optics"], "optics", "psf_sigma_px", "px", 0.0, MAX_PSF_SIGMA_PX, True,
+                         f" (a Gaussian lens PSF wider than {MAX_PSF_SIGMA_PX:g} px is a defocused capture or "
+                         f"a unit mistake: sigma is in pixels)")
+    prnu = _bounded(sensor_doc, "sensor", "prnu_rms", "", 0.0, MAX_PRNU_RMS, False,
+                    " (a fraction of the signal [1]: 0.005 is 0.5 %)")
     frames, exposures, poses, clipped = [], [], [], []
     for k, record in enumerate(document["frames"]):
         raw, black, file_exposure = _read_frame(directory, record, k, (ny, nx), pattern, sensor_doc)
@@ -151,6 +195,11 @@ def load_capture(directory, binning: int = 1) -> Capture:
         raise CaptureError(f"{directory}: every pixel of every frame is clipped at the white level {white:g} DN: "
                            f"shorten the exposures")
     exposure_s, pose = np.array(exposures), np.array(poses)
+    dark = _dark_frames(directory, document, (ny, nx), pattern, sensor_doc, white, exposure_s)
+    dark_hot = np.zeros((ny, nx), bool)
+    if dark is not None:
+        dark_hot, levels = dark_signal.dark_frame_hot(dark, exposure_s)
+        signal = signal - np.stack([dark_signal.level_for(levels, t) for t in exposure_s])
     sensor = Sensor(
         responsivity=jnp.asarray(sensor_doc["responsivity"], jnp.float64),
         gain=jnp.asarray(sensor_doc["gain_e_per_dn"], jnp.float64),
@@ -163,7 +212,7 @@ def load_capture(directory, binning: int = 1) -> Capture:
         raise CaptureError(f"{CAPTURE_FILE}: camera.pixel_mapping must be one of {', '.join(PIXEL_MAPPINGS)}, "
                            f"got {mapping!r}")
     camera = _camera(camera_doc, mapping, (nx, ny))
-    hot = hot_pixels(signal, exposure_s, pose, clipped, sensor)
+    hot = hot_pixels(signal, exposure_s, pose, clipped, sensor, prnu) | dark_hot
     x, y = (np.asarray(a, np.float64) for a in pixel_centers(camera))
     response = (np.asarray(sensor.responsivity)[cfa_channels(pattern, (ny, nx))]
                 * _illumination(directory, document, camera))
@@ -173,6 +222,10 @@ def load_capture(directory, binning: int = 1) -> Capture:
         peak_share=np.ones_like(response), poses=tuple(p["scene"] for p in document["poses"]),
         unknown=tuple(document.get("unknown", ())), pixel_mapping=mapping,
         homographies=_fiducial_homographies(document) if mapping == "fiducials" else None,
+        psf_sigma_px=psf_sigma, prnu_rms=prnu,
+        dark_offset_dn=None if dark is None else dark.offset_dn,
+        dark_rate_dn_per_s=None if dark is None else dark.rate_dn_per_s,
+        dark_exposure_s=() if dark is None else dark.exposure_s,
     )
     return capture if binning == 1 else binned(capture, binning)
 
@@ -242,6 +295,8 @@ def binned(capture: Capture, factor: int) -> Capture:
     the block size (the radiance's curvature over the block). A block with
     any clipped or hot pixel is left out; :mod:`fit.binning` finds blocks with
     an edge inside. Rows and columns beyond the last whole block are dropped.
+    The dark-signal maps are summed like the signal; ``psf_sigma_px`` and
+    ``prnu_rms`` stay per raw pixel (see :class:`Capture`).
 
     Raises:
         CaptureError: ``factor`` not an even integer >= 2, or larger than the frame.
@@ -266,8 +321,12 @@ def binned(capture: Capture, factor: int) -> Capture:
     def centroid(coordinate):  # the response-weighted centre: the colour channels' responses differ
         return (blocks(coordinate) * response).sum(-1) / block_response
 
+    def summed(array):
+        return None if array is None else blocks(array).sum(-1)
+
     return dataclasses.replace(
         capture, signal=blocks(capture.signal).sum(-1), clipped=blocks(capture.clipped).any(-1),
+        dark_offset_dn=summed(capture.dark_offset_dn), dark_rate_dn_per_s=summed(capture.dark_rate_dn_per_s),
         hot=blocks(capture.hot).any(-1), x_px=centroid(capture.x_px), y_px=centroid(capture.y_px),
         response=block_response, peak_share=response.max(axis=-1) / block_response,
         binning=factor)
@@ -337,14 +396,18 @@ def _document(directory: Path) -> dict:
     return document
 
 
-def _read_frame(directory, record, k, shape, pattern, sensor_doc):
-    """(raw DN (ny, nx) float64, black level per pixel, exposure from the file or None)."""
+def _read_frame(directory, record, k, shape, pattern, sensor_doc, label="frames"):
+    """(raw DN (ny, nx) float64, black level per pixel, exposure from the file or None); ``label``
+    names the list in messages ("frames" or "dark_frames")."""
+    if not isinstance(record, dict):
+        raise CaptureError(f"{CAPTURE_FILE}: {label}[{k}] must be an object with file and exposure_time_s [s], "
+                           f"got {record!r}")
     name = record.get("file")
     if not isinstance(name, str):
-        raise CaptureError(f"{CAPTURE_FILE}: frames[{k}].file must be a file name, got {name!r}")
+        raise CaptureError(f"{CAPTURE_FILE}: {label}[{k}].file must be a file name, got {name!r}")
     path = directory / name
     if not path.is_file():
-        raise CaptureError(f"{CAPTURE_FILE}: frames[{k}].file {name} not found in {directory}")
+        raise CaptureError(f"{CAPTURE_FILE}: {label}[{k}].file {name} not found in {directory}")
     suffix = path.suffix.lower()
     black = np.full(shape, float(sensor_doc["black_level_dn"]))
     exposure = None
@@ -358,13 +421,13 @@ def _read_frame(directory, record, k, shape, pattern, sensor_doc):
                 exposure = float(raw_file.other.shutter_speed) or None
                 index = raw_file.raw_pattern  # (2, 2) indices into black_level_per_channel
         except rawpy.LibRawError as error:
-            raise CaptureError(f"frames[{k}] {name}: cannot decode the raw file "
+            raise CaptureError(f"{label}[{k}] {name}: cannot decode the raw file "
                                f"({type(error).__name__}: {error}); is it truncated or corrupted?") from None
         if cfa != pattern:
-            raise CaptureError(f"frames[{k}] {name}: CFA pattern {cfa} disagrees with {CAPTURE_FILE} "
+            raise CaptureError(f"{label}[{k}] {name}: CFA pattern {cfa} disagrees with {CAPTURE_FILE} "
                                f"sensor.cfa_pattern {pattern}")
         if white != sensor_doc["white_level_dn"]:
-            raise CaptureError(f"frames[{k}] {name}: white level {white} DN disagrees with {CAPTURE_FILE} "
+            raise CaptureError(f"{label}[{k}] {name}: white level {white} DN disagrees with {CAPTURE_FILE} "
                                f"sensor.white_level_dn {sensor_doc['white_level_dn']} DN")
         black = np.tile(per_channel[index], (shape[0] // 2, shape[1] // 2)) if raw.shape == shape else black
     elif suffix in (".tif", ".tiff"):
@@ -373,35 +436,83 @@ def _read_frame(directory, record, k, shape, pattern, sensor_doc):
         try:
             raw = read_linear_tiff(path)
         except (ValueError, OSError) as error:
-            raise CaptureError(f"frames[{k}] {name}: cannot read the TIFF ({error})") from None
+            raise CaptureError(f"{label}[{k}] {name}: cannot read the TIFF ({error})") from None
     elif suffix == ".npz":
         try:
             with np.load(path, allow_pickle=False) as data:
                 raw = data["raw"]
         except (OSError, ValueError, KeyError) as error:
-            raise CaptureError(f"frames[{k}] {name}: cannot read array 'raw' from the NPZ ({error})") from None
+            raise CaptureError(f"{label}[{k}] {name}: cannot read array 'raw' from the NPZ ({error})") from None
     else:
-        raise CaptureError(f"frames[{k}] {name}: unknown frame format {suffix!r} "
+        raise CaptureError(f"{label}[{k}] {name}: unknown frame format {suffix!r} "
                            f"(raw files LibRaw reads, .tif/.tiff, .npz)")
     if raw.shape != shape:
-        raise CaptureError(f"frames[{k}] {name}: {raw.shape[1]} x {raw.shape[0]} px disagrees with {CAPTURE_FILE} "
+        raise CaptureError(f"{label}[{k}] {name}: {raw.shape[1]} x {raw.shape[0]} px disagrees with {CAPTURE_FILE} "
                            f"camera.resolution_px {shape[1]} x {shape[0]} px")
     return raw.astype(np.float64), black, exposure
 
 
-def _exposure(record, k, file_exposure) -> float:
+def _exposure(record, k, file_exposure, label="frames") -> float:
     given = record.get("exposure_time_s")
     if given is None and file_exposure is None:
-        raise CaptureError(f"frames[{k}] {record['file']}: no exposure time: give frames[{k}].exposure_time_s "
+        raise CaptureError(f"{label}[{k}] {record['file']}: no exposure time: give {label}[{k}].exposure_time_s "
                            f"in {CAPTURE_FILE} (the file holds none)")
     if given is None:
         return file_exposure
     if isinstance(given, bool) or not isinstance(given, (int, float)) or not math.isfinite(given) or given <= 0:
-        raise CaptureError(f"{CAPTURE_FILE}: frames[{k}].exposure_time_s must be > 0 s, got {given!r}")
+        raise CaptureError(f"{CAPTURE_FILE}: {label}[{k}].exposure_time_s must be > 0 s, got {given!r}")
     if file_exposure is not None and not math.isclose(given, file_exposure, rel_tol=EXPOSURE_RTOL):
-        raise CaptureError(f"frames[{k}] {record['file']}: exposure time {file_exposure:.6g} s in the file disagrees "
-                           f"with {CAPTURE_FILE} frames[{k}].exposure_time_s {given:.6g} s")
+        raise CaptureError(f"{label}[{k}] {record['file']}: exposure time {file_exposure:.6g} s in the file "
+                           f"disagrees with {CAPTURE_FILE} {label}[{k}].exposure_time_s {given:.6g} s")
     return float(given)
+
+
+def _bounded(section, section_name, key, unit, low, high, high_inclusive, why) -> float:
+    """``section[key]``, a finite number in [low, high] (or [low, high)); absent or null: ``low``."""
+    value = section.get(key)
+    if value is None:
+        return float(low)
+    unit_text = f" {unit}" if unit else ""
+    bound = f"<= {high:g}{unit_text}" if high_inclusive else f"< {high:g}{unit_text}"
+    in_range = (not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+                and value >= low and (value <= high if high_inclusive else value < high))
+    if not in_range:
+        raise CaptureError(f"{CAPTURE_FILE}: {section_name}.{key} must be >= {low:g}{unit_text} and {bound}"
+                           f"{why}, got {value!r}")
+    return float(value)
+
+
+def _dark_frames(directory, document, shape, pattern, sensor_doc, white, light_exposure_s):
+    """The dark frames' fitted :class:`fit.dark.DarkSignal`, or None without dark frames.
+
+    Raises:
+        CaptureError: a malformed record or frame (as for the light frames), or a light frame
+            whose exposure the dark frames do not cover.
+    """
+    records = document.get("dark_frames")
+    if records is None or records == []:
+        return None
+    if not isinstance(records, list):
+        raise CaptureError(f"{CAPTURE_FILE}: dark_frames must be a list of {{file, exposure_time_s [s]}}, "
+                           f"got {records!r}")
+    frames, exposures, clipped = [], [], []
+    for k, record in enumerate(records):
+        raw, black, file_exposure = _read_frame(directory, record, k, shape, pattern, sensor_doc, "dark_frames")
+        exposures.append(_exposure(record, k, file_exposure, "dark_frames"))
+        frames.append(raw - black)
+        clipped.append(raw >= white - SATURATION_MARGIN_DN)
+    dark = dark_signal.fit_dark_frames(np.stack(frames), np.array(exposures), np.stack(clipped))
+    for k, t in enumerate(light_exposure_s):
+        if not dark.covers(float(t)):
+            raise CaptureError(f"{CAPTURE_FILE}: frames[{k}]: {_not_covered(float(t), dark)}")
+    return dark
+
+
+def _not_covered(exposure_s, dark) -> str:
+    given = ", ".join(f"{t:g}" for t in dark.exposure_s)
+    return (f"exposure {exposure_s:g} s is not covered by dark_frames (exposures {given} s): give dark frames "
+            f"at {exposure_s:g} s, or at two or more exposures (the line d_0 + r t then applies up to "
+            f"{dark_signal.DARK_EXTRAPOLATION:g} x the longest)")
 
 
 def _illumination(directory, document, camera) -> np.ndarray:
@@ -421,38 +532,13 @@ def _illumination(directory, document, camera) -> np.ndarray:
                                             flat_field=None if flat is None else jnp.asarray(flat)))
 
 
-def hot_pixels(signal, exposure_s, pose, clipped, sensor: Sensor) -> np.ndarray:
-    """Pixels with a dark signal: the intercept of DN against exposure time is far above 0.
-
-    Per pose with at least two distinct unclipped exposures, each pixel's
-    signal is fitted as a + b t by least squares; a hot pixel's extra charge
-    does not scale with t, so a / sigma_a > HOT_PIXEL_Z marks it (sigma_a
-    from the noise model at the pixel's mean signal). Poses with one
-    exposure add nothing.
+def hot_pixels(signal, exposure_s, pose, clipped, sensor: Sensor, prnu_rms: float = 0.0) -> np.ndarray:
+    """Hot pixels found in the light frames alone: a constant dark offset
+    (:func:`fit.dark.intercept_hot`) or an excess over the same-channel
+    neighbours, rate-like or offset-like (:func:`fit.dark.neighbour_hot`).
 
     Returns:
         (ny, nx) bool.
     """
-    hot = np.zeros(signal.shape[1:], bool)
-    gain, read = float(sensor.gain), float(sensor.read_noise)
-    for p in np.unique(pose):
-        frames = np.flatnonzero(pose == p)
-        t = exposure_s[frames]
-        if len(np.unique(t)) < 2:
-            continue
-        usable = ~clipped[frames]
-        weights = usable.astype(float)
-        count = weights.sum(axis=0)
-        t_mean = (weights * t[:, None, None]).sum(axis=0) / np.maximum(count, 1)
-        d = signal[frames]
-        d_mean = (weights * d).sum(axis=0) / np.maximum(count, 1)
-        dt = (t[:, None, None] - t_mean) * weights
-        sxx = (dt * (t[:, None, None] - t_mean)).sum(axis=0)
-        slope = (dt * (d - d_mean)).sum(axis=0) / np.where(sxx > 0, sxx, 1.0)
-        intercept = d_mean - slope * t_mean
-        variance = (np.maximum(d_mean, 0.0) * gain + read**2) / gain**2 + 1.0 / 12.0
-        t2_mean = (weights * t[:, None, None] ** 2).sum(axis=0) / np.maximum(count, 1)
-        sigma = np.sqrt(variance * t2_mean / np.where(sxx > 0, sxx, np.inf))
-        enough = (count >= 2) & (sxx > 0)
-        hot |= enough & (intercept > HOT_PIXEL_Z * sigma)
-    return hot
+    return (dark_signal.intercept_hot(signal, exposure_s, pose, clipped, sensor)
+            | dark_signal.neighbour_hot(signal, exposure_s, clipped, sensor, prnu_rms))

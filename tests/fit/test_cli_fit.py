@@ -175,3 +175,27 @@ def test_unknown_free_parameter_and_missing_directory(capture_dir, tmp_path, cap
     assert status == 2 and "capture directory not found" in err
     status, out, err = run(capsys, "fit", capture_dir, "-o", tmp_path / "no" / "RESULT.json")
     assert status == 2 and "output directory" in err and "does not exist" in err
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["optics"].update(psf_sigma_px=-1),
+     "capture.json: optics.psf_sigma_px must be >= 0 px and <= 8 px (a Gaussian lens PSF wider than 8 px is a "
+     "defocused capture or a unit mistake: sigma is in pixels), got -1"),
+    (lambda d: d["sensor"].update(prnu_rms=0.5),
+     "capture.json: sensor.prnu_rms must be >= 0 and < 0.1 (a fraction of the signal [1]: 0.005 is 0.5 %), got 0.5"),
+    (lambda d: d.update(dark_frames=[{"file": "dark/d.npz", "exposure_time_s": 0.001}]),
+     f"dark_frames[0] dark/d.npz: {NX - 2} x {NY} px disagrees with capture.json camera.resolution_px {NX} x {NY} px"),
+    (lambda d: d.update(dark_frames=[{"file": "dark/d.npz", "exposure_time_s": 0.008}]),
+     "capture.json: frames[0]: exposure 0.001 s is not covered by dark_frames (exposures 0.008 s): give dark frames "
+     "at 0.001 s, or at two or more exposures (the line d_0 + r t then applies up to 2 x the longest)"),
+])
+def test_bad_dark_frames_optics_and_prnu_are_refused(capture_dir, tmp_path, capsys, edit, message):
+    bad = tmp_path / "bad"
+    shutil.copytree(capture_dir, bad)
+    (bad / "dark").mkdir()
+    width = NX - 2 if "px disagrees" in message else NX
+    np.savez(bad / "dark" / "d.npz", raw=np.full((NY, width), 512, np.uint16))
+    document = json.loads((bad / "capture.json").read_text())
+    edit(document)
+    (bad / "capture.json").write_text(json.dumps(document))
+    assert _refused(capsys, tmp_path, bad) == f"shadowfit: error: {message}"
