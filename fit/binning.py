@@ -1,12 +1,13 @@
-"""Which binned blocks the centre-point model describes: those without an edge inside.
+"""Which binned blocks the footprint model describes: those without an edge inside.
 
-A binned value is modelled as the radiance at its block's (response-weighted) centre times the
-block's summed response (:func:`fit.capture_file.binned`). That is accurate
-to second order where the radiance is smooth over the block, and wrong by
-a finite amount where the block straddles an edge: a reference patch's
-border (the albedo jumps) or, with the camera mapping, an occluder's
-silhouette (the view is blocked on one side). Such blocks are left out of
-the fit. Soft shadows need no care: the irradiance is continuous.
+A binned value is modelled as the block's summed response times the radiance averaged over a
+square footprint as wide as the block, centred at the block's response-weighted centre
+(:func:`fit.capture_file.binned`, :class:`fit.model.Measurement`). That is exact to first order
+and accurate to second order where the radiance is smooth over the block, and wrong by a finite
+amount where the block straddles an edge: a reference patch's border (the albedo jumps) or, with
+the camera mapping, an occluder's silhouette (the view is blocked on one side), because the
+block's pixels count with their colour channels' responses. Such blocks are left out of the fit.
+Soft shadows need no care: the irradiance is continuous.
 """
 
 from __future__ import annotations
@@ -24,10 +25,17 @@ from render.scene import albedo_at, receiver_points
 def straddling_blocks(capture, scenes) -> np.ndarray:
     """(P, ny, nx) bool: the binned values, per pose, whose block contains an edge.
 
-    Each of the block's pixel centres is classified by what it sees (which
-    reference patch, or the bare receiver, and whether the line of sight is
-    clear); a block whose pixels disagree straddles an edge. All False for an
-    unbinned capture.
+    Points every half pixel over the block's square, its boundary included
+    (the pixel centres, edges and corners), are classified by what they see
+    (which reference patch, or the bare receiver, and whether the line of
+    sight is clear); a block whose points disagree straddles an edge. An
+    edge inside the square crosses between two of them unless it cuts off
+    less than half a pixel's corner. All False for an unbinned capture.
+
+    Such blocks are left out although the footprint model would treat their
+    coverage exactly: a block's value weights its pixels by their colour
+    channels' responses, so an edge in one pixel of the block counts with
+    that channel's weight, not the block's mean.
 
     Args:
         capture: a :class:`fit.capture_file.Capture`.
@@ -39,8 +47,8 @@ def straddling_blocks(capture, scenes) -> np.ndarray:
     if b == 1:
         return np.zeros((len(scenes),) + shape, bool)
     rows, columns = np.indices(shape)
-    offsets = np.arange(b)
-    x = (columns * b)[..., None, None] + offsets[None, :]  # (ny, nx, b, b): the block's pixel centres
+    offsets = np.arange(2 * b + 1) * 0.5 - 0.5  # the block's pixel centres, edges and corners, every half pixel
+    x = (columns * b)[..., None, None] + offsets[None, :]  # (ny, nx, 2b + 1, 2b + 1)
     y = (rows * b)[..., None, None] + offsets[:, None]
     homographies = capture.homographies
     out = []
@@ -59,6 +67,6 @@ def straddling_blocks(capture, scenes) -> np.ndarray:
             st = mapped[..., :2] / mapped[..., 2:]
             points = receiver_points(receiver, jnp.asarray(st[..., 0]), jnp.asarray(st[..., 1]))
             seen = np.ones(x.shape, bool)
-        label = np.where(seen, np.asarray(albedo_at(labels, points)), -2.0).reshape(shape + (b * b,))
+        label = np.where(seen, np.asarray(albedo_at(labels, points)), -2.0).reshape(shape + (-1,))
         out.append(np.any(label != label[..., :1], axis=-1))
     return np.stack(out)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
 from fit import goodness, model, outliers
 from fit.binning import straddling_blocks
@@ -21,6 +23,7 @@ from fit.capture_file import SATURATION_MARGIN_DN, Capture
 from fit.identify import diagnose
 from fit.regions import region_maps
 from fit.solvers import MAX_ITERATIONS, Solution, make_solver, solve
+from render.measurement import footprint_radiance
 from render.scene import RectLight
 from shadowfit.scene_file import scene_from_dict
 
@@ -30,6 +33,7 @@ REWEIGHTINGS = 1  # solves with weights from the previous solve's prediction (on
 CLIP_GUARD_SIGMA = 4.0  # [1]: pixels predicted within this many sigma of the white level are left out
 START_AGREEMENT_SIGMA = 1e-3  # [standard errors]: a start whose optimum is this close reached the kept one
 SIZE_CANDIDATES = (0.05, 0.1, 0.2, 0.4, 0.8)  # start sizes tried, times the light's distance to the receiver [1]
+MEASUREMENTS = ("footprint", "center")
 _COMPILED: dict = {}
 
 
@@ -131,39 +135,103 @@ def scenes_from_capture(capture: Capture, fill: dict | None = None) -> tuple:
     return tuple(scenes)
 
 
-def fitted_mask(capture: Capture, scenes) -> np.ndarray:
-    """(F, ny, nx) bool: the values a fit uses: neither clipped nor hot, and (binned) no edge
-    inside the block (:func:`fit.binning.straddling_blocks`)."""
-    return capture.usable & ~straddling_blocks(capture, scenes)[capture.pose]
+def measurement_of(capture: Capture, kind: str = "footprint") -> model.Measurement:
+    """The measurement model of a capture: footprints as wide as its binning, its PSF (capture.json
+    ``optics.psf_sigma_px``, in units of the values' grid: px / binning)."""
+    if kind not in MEASUREMENTS:
+        raise ValueError(f"measurement must be one of {', '.join(MEASUREMENTS)}, got {kind!r}")
+    psf = float(getattr(capture, "psf_sigma_px", 0.0) or 0.0) / capture.binning
+    if kind == "center" and psf > 0.0:
+        raise ValueError("the centre-sampled measurement model has no PSF; use the footprint model")
+    return model.Measurement(kind=kind, width_px=float(capture.binning), psf_sigma_px=psf,
+                             grid=tuple(capture.x_px.shape) if psf > 0.0 else ())
 
 
-def observations(capture: Capture, scenes) -> model.Observations:
+def footprint_valid(capture: Capture, scenes, measurement: model.Measurement) -> np.ndarray:
+    """(P, ny, nx) bool: values whose footprint the model treats exactly (``valid`` of
+    :func:`render.measurement.footprint_radiance`), per pose; with a PSF, also every value within its
+    kernel radius of an invalid one. Validity depends only on the camera, the receiver, its patches
+    and the occluders, none of them fitted."""
+    shape = capture.x_px.shape
+    if measurement.kind == "center":
+        return np.ones((len(scenes),) + shape, bool)
+    out = []
+    homographies = capture.homographies
+    for p, scene in enumerate(scenes):
+        homography = None if homographies is None else jnp.asarray(homographies[p])
+        valid = np.asarray(_validity(scene, capture.camera, jnp.asarray(capture.x_px).ravel(),
+                                     jnp.asarray(capture.y_px).ravel(), measurement.width_px, measurement.order,
+                                     homography)).reshape(shape)
+        if measurement.psf_sigma_px > 0.0:
+            radius = model.psf_radius_px(measurement.psf_sigma_px)
+            valid = ~ndimage.binary_dilation(~valid, structure=np.ones((3, 3), bool), iterations=radius)
+        out.append(valid)
+    return np.stack(out)
+
+
+@functools.partial(jax.jit, static_argnames=("order",))
+def _validity(scene, camera, x, y, width_px, order, homography):
+    return footprint_radiance(scene, camera, x, y, width_px, order, homography)[1]
+
+
+def fitted_mask(capture: Capture, scenes, measurement: model.Measurement | None = None) -> np.ndarray:
+    """(F, ny, nx) bool: the values a fit uses: neither clipped nor hot, (binned) no edge inside
+    the block (:func:`fit.binning.straddling_blocks`), and a footprint the model treats exactly
+    (:func:`footprint_valid`)."""
+    measurement = measurement_of(capture) if measurement is None else measurement
+    mask = capture.usable & ~straddling_blocks(capture, scenes)[capture.pose]
+    return mask & footprint_valid(capture, scenes, measurement)[capture.pose]
+
+
+def observations(capture: Capture, scenes, measurement: model.Measurement | None = None) -> model.Observations:
     """Every value (pixel or binned block) of every frame as fit data; those outside
     :func:`fitted_mask` get weight 0. The weights are the measured values' sigma, for the first
     solve only (see :func:`reweighted`)."""
+    measurement = measurement_of(capture) if measurement is None else measurement
     count = capture.x_px.size
     signal = capture.signal.reshape(len(capture.signal), count)
-    weight = fitted_mask(capture, scenes).reshape(signal.shape) / model.noise_sigma(
+    weight = fitted_mask(capture, scenes, measurement).reshape(signal.shape) / model.noise_sigma(
         signal, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
     st = capture.receiver_st()
+    empty = jnp.zeros(0)
+    psf_x, psf_y = _psf_grid(capture, measurement)
     return model.Observations(
         signal=jnp.asarray(signal), weight=jnp.asarray(weight), exposure=jnp.asarray(capture.exposure_s),
         x=jnp.asarray(capture.x_px).ravel(), y=jnp.asarray(capture.y_px).ravel(),
         response=jnp.asarray(capture.response).ravel(),
-        receiver_st=jnp.zeros(0) if st is None else jnp.asarray(st.reshape(len(st), count, 2)),
+        receiver_st=empty if st is None else jnp.asarray(st.reshape(len(st), count, 2)),
+        homographies=empty if capture.homographies is None else jnp.asarray(capture.homographies),
+        psf_x=psf_x, psf_y=psf_y,
     )
 
 
-def _functions(layout, frame_pose, mapping, solver, max_iterations):
+def _psf_grid(capture: Capture, measurement: model.Measurement):
+    """The values' grid widened by the PSF kernel's radius (flattened x, y [px]), or empty arrays:
+    the margin at the geometric block centres, the interior at the values' own centres."""
+    if measurement.psf_sigma_px == 0.0:
+        return jnp.zeros(0), jnp.zeros(0)
+    m = model.psf_radius_px(measurement.psf_sigma_px)
+    b = capture.binning
+    ny, nx = capture.x_px.shape
+    columns, rows = np.meshgrid(np.arange(-m, nx + m), np.arange(-m, ny + m))
+    x = (columns + 0.5) * b - 0.5
+    y = (rows + 0.5) * b - 0.5
+    x[m:m + ny, m:m + nx] = capture.x_px
+    y[m:m + ny, m:m + nx] = capture.y_px
+    return jnp.asarray(x.ravel()), jnp.asarray(y.ravel())
+
+
+def _functions(layout, frame_pose, mapping, solver, max_iterations, measurement: model.Measurement | None = None):
     """(residual, jacobian, solve), jitted; residual and Jacobian are shared by every fit of this
     structure whatever the solver, so they compile once."""
+    measurement = model.Measurement() if measurement is None else measurement
     key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
-           frame_pose, mapping)
+           frame_pose, mapping, measurement)
     if key not in _COMPILED:
         def residual(theta, data, scenes, base_center, camera, sensor):
             theta = theta.astype(data.signal.dtype)  # the solver's float64 theta in a float32 model
             return model.whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data,
-                                            mapping)
+                                            mapping, measurement)
 
         residual = jax.jit(residual)
         # jacfwd of the jitted residual: the same compiled derivative as jaxopt's own, so it compiles once
@@ -258,7 +326,8 @@ def guarded_weights(capture: Capture, predicted, used) -> np.ndarray:
 def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | None = None,
                 max_iterations: int = MAX_ITERATIONS, albedo: float | None = None,
                 noise_known: bool = True, starts: int = 1, seed: int = 0,
-                dtype=jnp.float64, noise_known_exactly: bool = False) -> FitResult:
+                dtype=jnp.float64, noise_known_exactly: bool = False,
+                measurement: str = "footprint") -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -275,6 +344,9 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         noise_known_exactly: where the fit has a ``model_mismatch`` verdict
             (:mod:`fit.goodness`), keep the covariance (J^T J)^-1 instead of
             scaling it by the reduced chi^2 (the default scales it).
+        measurement: "footprint" (each value the average over its square,
+            with the capture's PSF) or "center" (the centre ray: the model
+            before footprints, biased where edges are in view; for comparison).
         starts: solves from this many starts: the start, and starts - 1
             random ones off from it by a factor in [1/3, 3] (log-uniform) per
             parameter; the lowest chi^2 is kept and ``result.starts`` says
@@ -304,8 +376,10 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     free = default_free(scenes[0]) if free is None else tuple(free)
     layout = model.layout_for(free, scenes[0])
     frame_pose = tuple(int(p) for p in capture.pose)
-    residual, jacobian, compiled = _functions(layout, frame_pose, capture.pixel_mapping, solver, max_iterations)
-    data = observations(capture, scenes)
+    measured_by = measurement_of(capture, measurement)
+    residual, jacobian, compiled = _functions(layout, frame_pose, capture.pixel_mapping, solver, max_iterations,
+                                              measured_by)
+    data = observations(capture, scenes, measured_by)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
     args = cast_floats((data, scenes, base_center, capture.camera, capture.sensor), dtype)
     theta0 = initial_theta(layout, scenes, residual, args)
@@ -336,7 +410,12 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
                        int(np.count_nonzero(np.asarray(args[0].weight))), scenes, base_center, timings)
     summary = {"frames": int(len(capture.signal)), "values": int(np.asarray(args[0].weight).size),
                "used": result.used, "binning": int(capture.binning), "pixel_mapping": capture.pixel_mapping,
-               "dtype": str(np.dtype(args[0].signal.dtype)), "image_shape": list(capture.x_px.shape)}
+               "dtype": str(np.dtype(args[0].signal.dtype)), "image_shape": list(capture.x_px.shape),
+               "measurement": {"kind": measured_by.kind, "footprint_px": measured_by.width_px,
+                               "gauss_legendre_order": measured_by.order if measured_by.kind == "footprint" else None,
+                               "psf_sigma_px": measured_by.psf_sigma_px * capture.binning,
+                               "values_left_out_as_inexact": int(np.count_nonzero(
+                                   capture.usable & ~footprint_valid(capture, scenes, measured_by)[capture.pose]))}}
     result = dataclasses.replace(result, observations=args[0], starts=start_agreement(trials, best_start, result),
                                  data=summary, outliers=found)
     mismatched = result.reduced_chi2 > goodness.mismatch_limit(result.dof) and np.isfinite(result.chi2)
@@ -399,7 +478,8 @@ def predicted_values(capture: Capture, result: FitResult, albedo: float | None =
     """
     scenes = scenes_from_capture(capture, None if albedo is None else {"receiver.albedo": albedo})
     residual, _, _ = _functions(result.layout, tuple(int(p) for p in capture.pose), capture.pixel_mapping,
-                                result.solution.solver, MAX_ITERATIONS)
+                                result.solution.solver, MAX_ITERATIONS,
+                                measurement_of(capture, result.data["measurement"]["kind"]))
     data = result.observations
     unit = dataclasses.replace(data, weight=jnp.ones_like(data.weight))  # residual = measured - predicted
     base_center = jnp.asarray(model.light_center(scenes[0].light))
@@ -492,7 +572,7 @@ def true_theta(layout, truth_scene) -> np.ndarray:
     return theta
 
 
-def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm") -> dict:
+def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm", measurement: str = "footprint") -> dict:
     """Cramer-Rao bound of the natural parameters at the truth: name -> standard deviation.
 
     The Fisher information J^T J of the whitened residuals at the true
@@ -507,9 +587,10 @@ def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm") ->
     """
     scenes = scenes_from_capture(capture)
     layout = model.layout_for(tuple(free), scenes[0])
+    measured_by = measurement_of(capture, measurement)
     residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), capture.pixel_mapping, solver,
-                                       MAX_ITERATIONS)
-    data = observations(capture, scenes)
+                                       MAX_ITERATIONS, measured_by)
+    data = observations(capture, scenes, measured_by)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
     theta = jnp.asarray(true_theta(layout, truth["scene"]))
     mask = np.asarray(data.weight) > 0  # fitted_mask, as observations() applied it

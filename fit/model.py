@@ -43,7 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from render.irradiance import radiance
-from render.measurement import pixel_radiance
+from render import psf
+from render.measurement import FOOTPRINT_ORDER, footprint_radiance, pixel_radiance
 from render.scene import DiskLight, PolygonLight, RectLight, Scene
 from render.sensor import QUANTISATION_VARIANCE
 
@@ -51,6 +52,7 @@ TRANSFORMS = {"radiance": "log", "size": "log", "radius": "log", "intensity": "l
               "position": "none"}
 UNITS = {"radiance": "W/(m^2 sr)", "size": "m", "radius": "m", "intensity": "W/sr", "albedo": "1",
          "position": "m"}
+RENDER_CHUNK = 32768  # values rendered per step of the model (bounds the renderer's memory, not its speed)
 POINT_SIZE_RATIO = 1e-3  # [1]: the point model's light size over its distance to the receiver centre
 
 
@@ -218,6 +220,10 @@ class Observations:
         receiver_st: with the fiducial mapping, the receiver-plane (s, t) [m]
             each value sees in each pose, (P, N, 2); with the camera mapping
             an empty (0,) array.
+        homographies: with the fiducial mapping, each pose's pixel -> (s, t)
+            homography (P, 3, 3); else an empty (0,) array.
+        psf_x, psf_y: with a PSF, the coordinates [px] of the values' grid
+            widened by the kernel radius on every side, flattened; else empty.
     """
 
     signal: jax.Array
@@ -227,6 +233,9 @@ class Observations:
     y: jax.Array
     response: jax.Array
     receiver_st: jax.Array
+    homographies: jax.Array = None
+    psf_x: jax.Array = None
+    psf_y: jax.Array = None
 
 
 jax.tree_util.register_dataclass(Observations, data_fields=[f.name for f in dataclasses.fields(Observations)],
@@ -245,7 +254,51 @@ def noise_sigma(signal, sensor, pixels_per_value: int = 1, prnu_rms: float = 0.0
     return np.sqrt(variance)
 
 
-def seen_radiance(scene: Scene, camera, data: Observations, pose: int, mapping: str):
+@dataclasses.dataclass(frozen=True)
+class Measurement:
+    """How a value's radiance is predicted (static: part of a fit's compiled structure).
+
+    Attributes:
+        kind: "footprint" (the average over the value's square, :func:`render.measurement.footprint_radiance`:
+            Gauss-Legendre nodes for the smooth irradiance, exact coverage of patch borders and occluder
+            silhouettes) or "center" (the centre ray only, the model before footprints: kept to show its bias).
+        order: Gauss-Legendre nodes per axis of a footprint.
+        width_px: footprint width [px]: the binning b (a block is a bigger footprint).
+        psf_sigma_px: sigma of the lens's Gaussian PSF [px] (0: none), applied to the footprint-averaged
+            image (:func:`render.psf.gaussian_psf`); values within its kernel radius of the frame's
+            border are predicted from a rendered margin.
+        grid: (ny, nx) of the values' grid (needed to blur).
+        chunk: values rendered per step (memory: the renderer's intermediates and forward-mode
+            tangents grow with it, not with the frame).
+    """
+
+    kind: str = "footprint"
+    order: int = FOOTPRINT_ORDER
+    width_px: float = 1.0
+    psf_sigma_px: float = 0.0
+    grid: tuple = ()
+    chunk: int = RENDER_CHUNK
+
+
+def psf_radius_px(sigma_px: float) -> int:
+    """The PSF kernel's radius [grid steps] (:func:`render.psf.psf_radius_px`)."""
+    return psf.psf_radius_px(sigma_px)
+
+
+def _chunked(function, x, y, chunk: int):
+    """function(x, y) over (N,) coordinates, ``chunk`` values per step of a lax.map (padded)."""
+    count = x.shape[0]
+    if count <= chunk:
+        return function(x, y)
+    steps = -(-count // chunk)
+    pad = steps * chunk - count
+    xs = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad,))]).reshape(steps, chunk)
+    ys = jnp.concatenate([y, jnp.broadcast_to(y[-1:], (pad,))]).reshape(steps, chunk)
+    return jax.lax.map(lambda xy: function(*xy), (xs, ys)).reshape(-1)[:count]
+
+
+def seen_radiance(scene: Scene, camera, data: Observations, pose: int, mapping: str,
+                  measurement: Measurement = Measurement()):
     """Radiance [W/(m^2 sr)] each value sees in one pose, (N,).
 
     "camera": the posed camera's rays (an occluder between the receiver and
@@ -253,27 +306,40 @@ def seen_radiance(scene: Scene, camera, data: Observations, pose: int, mapping: 
     pixel by the pose's homography, L_out = rho / pi E there (the view is
     taken to be clear: mask pixels an occluder hides).
     """
-    if mapping == "camera":
-        return pixel_radiance(scene, camera, data.x, data.y)[0]
-    st = data.receiver_st[pose]
-    receiver = scene.receiver
-    points = receiver.origin + st[:, :1] * receiver.u_axis + st[:, 1:] * receiver.v_axis
-    return radiance(scene, points)
+    if measurement.kind == "center":
+        if mapping == "camera":
+            return pixel_radiance(scene, camera, data.x, data.y)[0]
+        st = data.receiver_st[pose]
+        receiver = scene.receiver
+        points = receiver.origin + st[:, :1] * receiver.u_axis + st[:, 1:] * receiver.v_axis
+        return radiance(scene, points)
+    homography = None if mapping == "camera" else data.homographies[pose]
+
+    def footprint(x, y):
+        return footprint_radiance(scene, camera, x, y, measurement.width_px, measurement.order, homography)[0]
+
+    if measurement.psf_sigma_px == 0.0:
+        return _chunked(footprint, data.x, data.y, measurement.chunk)
+    margin = psf_radius_px(measurement.psf_sigma_px)
+    ny, nx = measurement.grid
+    image = _chunked(footprint, data.psf_x, data.psf_y, measurement.chunk).reshape(ny + 2 * margin, nx + 2 * margin)
+    return psf.gaussian_psf(image, measurement.psf_sigma_px, margin).reshape(-1)
 
 
 def predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, data: Observations,
-                     mapping: str = "camera", gain=1.0):
-    """Predicted black-subtracted DN of every fitted value and frame, (F, N): response L t / gain."""
+                     mapping: str = "camera", gain=1.0, measurement: Measurement = Measurement()):
+    """Predicted black-subtracted DN of every fitted value and frame, (F, N): response L t / gain.
+    Each pose is rendered once; its frames differ only in the exposure time."""
     per_pose = {}
     for p in sorted(set(frame_pose)):
         fitted = apply(theta, layout, scenes[p], base_center)
-        per_pose[p] = data.response * seen_radiance(fitted, camera, data, p, mapping) / gain
+        per_pose[p] = data.response * seen_radiance(fitted, camera, data, p, mapping, measurement) / gain
     return jnp.stack([per_pose[p] * data.exposure[f] for f, p in enumerate(frame_pose)])
 
 
 def whitened_residuals(theta, layout, scenes, frame_pose, base_center, camera, sensor, data: Observations,
-                       mapping: str = "camera"):
+                       mapping: str = "camera", measurement: Measurement = Measurement()):
     """(measured - predicted) / sigma, masked values 0, flattened (F N,)."""
     predicted = predicted_signal(theta, layout, scenes, frame_pose, base_center, camera, data, mapping,
-                                 sensor.gain)
+                                 sensor.gain, measurement)
     return ((data.signal - predicted) * data.weight).ravel()

@@ -186,9 +186,13 @@ def summary_line(result: dict, laws: dict | None) -> tuple[str, str, dict]:
         text += "law checks not given"
     else:
         text += f"{violations} law violation{'s' if violations != 1 else ''}"
-    css = "warning" if (not converged or violations) else ""
+    mismatch = result.get("model_mismatch")
+    if mismatch:
+        text = "MODEL MISMATCH: the model does not describe the data; " + text
+    css = "warning" if (not converged or violations or mismatch) else ""
     numbers = {"model": result["model"], "solver": result["solver"], "converged": converged, "chi2": chi2,
-               "dof": dof, "reduced_chi2": reduced, "law_violations": violations}
+               "dof": dof, "reduced_chi2": reduced, "law_violations": violations,
+               "model_mismatch": bool(mismatch)}
     return text, css, numbers
 
 
@@ -212,9 +216,21 @@ def summary_section(result: dict) -> Section:
         rows.append(("starts (reached the optimum / converged / count)",
                      f"{multi.get('reached_optimum', MISSING)} / {multi.get('converged', MISSING)} / "
                      f"{multi.get('count', MISSING)}"))
+    outliers = result.get("outliers")
+    if outliers:
+        rows.append(("outliers left out (values / pixels in every frame)",
+                     f"{format_number(outliers.get('count'))} / {format_number(outliers.get('hot_pixels'))} "
+                     f"(beyond {format_number(outliers.get('threshold_sigma'))} σ)"))
+    measurement = data.get("measurement")
+    if isinstance(measurement, dict):
+        rows.append(("measurement model", f"{measurement.get('kind')}, footprint {format_number(measurement.get('footprint_px'))}"
+                     f" px, PSF σ = {format_number(measurement.get('psf_sigma_px'))} px"))
     for key, value in timings.items():
         rows.append((f"time: {key} [s]", format_number(value, 3)))
     blocks = [Table("summary-table", "The fit at a glance", ("quantity", "value"), tuple(rows), row_header=True)]
+    mismatch = result.get("model_mismatch")
+    if mismatch:
+        blocks.insert(0, Paragraph(mismatch.get("message", "MODEL MISMATCH"), "warning"))
     if not result["converged"]:
         blocks.insert(1, Paragraph("The fit did not converge: the parameters below are where the solver stopped, "
                                    "not an optimum.", "warning"))
@@ -499,20 +515,25 @@ def laws_section(laws: dict | None):
                                   "is cos θ."))
         rows, classes = [], []
         for s in series_list:
+            inconclusive = s.get("outcome") == "inconclusive"  # LAWS.json before outcomes: pass or violation
             blocks.append(Paragraph(f"{s['series'].replace('_', ' ')}: {s['verdict']}",
-                                    "violation" if s["violation"] else "ok"))
+                                    "violation" if s["violation"] else "warning" if inconclusive else "ok"))
             rows.append((s["series"], _number_cell(format_measurement(s["m"], s["standard_error"])),
                          _number_cell(format_number(s["m_physics"], 4)), _number_cell(format_pull(s.get("pull"))),
-                         _number_cell(format_number(len(s["points"]))), "YES" if s["violation"] else "no"))
-            classes.append("violation" if s["violation"] else "")
+                         _number_cell(format_number(len(s["points"]))),
+                         "YES" if s["violation"] else "inconclusive" if inconclusive else "no"))
+            classes.append("violation" if s["violation"] else "warning" if inconclusive else "")
         blocks.append(Table("cosine", "Cosine-power fits", ("series", "m", "m (physics)", "pull", "points",
                                                             "violation"), tuple(rows), tuple(classes), row_header=True))
     numbers["cosine"] = [{key: s.get(key) for key in ("series", "m", "standard_error", "m_physics", "pull",
-                                                      "violation", "verdict", "points")} for s in series_list]
+                                                      "violation", "outcome", "size_source", "verdict", "points")}
+                         for s in series_list]
     if laws["violations"]:
         blocks.append(Items("violations", tuple(laws["violations"]), "violation"))
     else:
         blocks.append(Paragraph("No law violated.", "ok"))
+    if laws.get("inconclusive"):
+        blocks.append(Items("inconclusive", tuple(laws["inconclusive"]), "warning"))
     return Section("section-laws", "Physical-law checks", explanation, tuple(blocks)), made, numbers
 
 

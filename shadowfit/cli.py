@@ -170,6 +170,11 @@ def _add_fit(commands) -> None:
                             help="where the fit's chi2/dof exceeds what the noise allows (a model_mismatch "
                             "verdict), keep the standard errors of the noise model instead of scaling them by "
                             "sqrt(chi2/dof) (default: scale them)")
+    fit_parser.add_argument("--measurement", choices=("footprint", "center"), default="footprint",
+                            help="footprint (default): each value is the average of the radiance over its pixel's "
+                            "square (binned: its block's), with the capture's PSF; center: the centre ray only, "
+                            "the model before footprints, biased where patch borders or silhouettes are in view "
+                            "(for comparison; docs/result.md)")
     fit_parser.add_argument("--scene", metavar="SCENE.json",
                             help="the scene to fit (docs/scene.md), in place of capture.json's; only for a "
                             "capture with one pose. Its values are the fixed values and the free ones' defaults")
@@ -185,7 +190,7 @@ def _add_fit(commands) -> None:
                             "model evaluation)")
     fit_parser.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
     fit_parser.add_argument("--float32", action="store_true",
-                            help="evaluate the model in float32 (faster; converged within 1e-2 standard errors "
+                            help="evaluate the model in float32 (faster; converged within 3e-2 standard errors "
                             "instead of 1e-3)")
     fit_parser.set_defaults(handler=_fit)
 
@@ -452,7 +457,8 @@ def _fit(args) -> int:
     say(f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values"
         f"{f' ({args.binning} x {args.binning} px each)' if args.binning > 1 else ''}, "
         f"{int(capture.usable.sum())} usable ({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot)")
-    options = {"starts": args.starts, "seed": args.seed, "dtype": jnp.float32 if args.float32 else jnp.float64}
+    options = {"starts": args.starts, "seed": args.seed, "dtype": jnp.float32 if args.float32 else jnp.float64,
+               "measurement": args.measurement}
     try:
         analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say,
                            noise_known=not args.noise_unknown, noise_known_exactly=args.noise_known_exactly,

@@ -157,7 +157,7 @@ def test_float32_fit_converges_to_the_float64_optimum(fitted_emission):
     capture, reference = fitted_emission
     single = fit_capture(capture, GEOMETRY_FIXED, dtype=jnp.float32)
     assert single.observations.signal.dtype == jnp.float32 and single.data["dtype"] == "float32"
-    assert single.converged and single.solution.newton_decrement < 1e-4
+    assert single.converged and single.solution.newton_decrement < 1e-3, single.solution
     assert _distance_in_sigma(single, reference) < 0.05
     for name in GEOMETRY_FIXED:
         np.testing.assert_allclose(single.standard_errors[name], reference.standard_errors[name], rtol=1e-3)
