@@ -14,6 +14,7 @@ layout and both JSON formats are documented in ``docs/capture.md``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import shutil
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from data_synth import spectral
+from data_synth import realistic, spectral
 from data_synth.dng import DngMetadata, write_dng
 from data_synth.plan import CapturePlan, PlanError
 from data_synth.series import Pose, capture_poses, light_center
@@ -45,7 +46,10 @@ CAPTURE_FILE = "capture.json"
 TRUTH_FILE = "truth.json"
 FLAT_FIELD_FILE = "flat_field.npy"
 FRAMES_DIR = "frames"
+DARK_DIR = "dark"
 HOT_PIXEL_STREAM = 1  # seed-sequence word of the hot-pixel draw (frames use jax keys)
+DARK_CURRENT_STREAM = 2  # seed-sequence word of the dark-current hot pixels
+PRNU_STREAM = 3  # seed-sequence word of the PRNU gain map
 HOT_PIXEL_OFFSET = (0.1, 0.5)  # fraction [1] of the black-to-white range a hot pixel adds
 DISK_VIEW_SIDES = 64  # sides of the polygon circumscribing a disk light in the view check
 SERIES_UNITS = {"base": None, "light_distance": "m", "light_tilt": "deg", "receiver_tilt": "deg"}
@@ -82,6 +86,8 @@ class Setup:
         frames: every frame, pose by pose.
         unknown: scene fields written as null in capture.json.
         fiducial_pixels: per pose, the fiducials' pixel positions, shape (F, 2).
+        dark_frames: the lens-capped frames (pose -1), numbered after the
+            light frames (their noise keys follow the light frames').
     """
 
     scene: Scene
@@ -92,6 +98,7 @@ class Setup:
     frames: tuple[FramePlan, ...]
     unknown: tuple[str, ...]
     fiducial_pixels: tuple[np.ndarray, ...]
+    dark_frames: tuple[FramePlan, ...] = ()
 
 
 def build_camera(plan: CapturePlan, dtype=jnp.float64) -> PinholeCamera:
@@ -145,8 +152,11 @@ def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
         for exposure in exposures:
             number = len(frames)
             frames.append(FramePlan(number, index, float(exposure), f"{FRAMES_DIR}/frame_{number:03d}.dng"))
+    dark = tuple(FramePlan(len(frames) + k, -1, float(t), f"{DARK_DIR}/dark_{k:03d}.dng")
+                 for k, t in enumerate(plan.dark_frames_s))
     return Setup(scene=scene, plan=plan, camera=camera, sensor=build_sensor(plan, dtype), poses=poses,
-                 frames=tuple(frames), unknown=unknown_fields(scene, plan), fiducial_pixels=fiducial_pixels)
+                 frames=tuple(frames), unknown=unknown_fields(scene, plan), fiducial_pixels=fiducial_pixels,
+                 dark_frames=dark)
 
 
 def _series_of(plan: CapturePlan, kind: str):
@@ -281,35 +291,118 @@ def hot_pixels(setup: Setup, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return index, offset
 
 
+def dark_current_hot_pixels(setup: Setup, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices of the dark-current hot pixels and their dark current [e-/s].
+
+    round(fraction nx ny) pixels, drawn without repeats from those that are
+    not fixed-offset hot pixels; rates log-uniform in the plan's range. Fixed
+    over all frames; NumPy ``SeedSequence([seed, 2])``.
+    """
+    nx, ny = setup.camera.resolution
+    plan = setup.plan
+    count = int(round(plan.dark_current_hot_pixel_fraction * nx * ny))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, DARK_CURRENT_STREAM]))
+    free = np.setdiff1d(np.arange(nx * ny), hot_pixels(setup, seed)[0], assume_unique=True)
+    index = np.sort(rng.choice(free, size=count, replace=False))
+    low, high = np.log(plan.dark_current_hot_pixel_rate_e_per_s)
+    return index, np.exp(rng.uniform(low, high, size=count))
+
+
+def prnu_gain(setup: Setup, seed: int) -> np.ndarray | None:
+    """The PRNU gain map max(1 + prnu_rms z, 0) [1], z standard normal, shape (ny, nx); None without PRNU.
+    NumPy ``SeedSequence([seed, 3])``."""
+    rms = setup.plan.sensor.prnu_rms
+    if rms == 0.0:
+        return None
+    nx, ny = setup.camera.resolution
+    rng = np.random.default_rng(np.random.SeedSequence([seed, PRNU_STREAM]))
+    return np.maximum(1.0 + rms * rng.standard_normal((ny, nx)), 0.0)
+
+
+def dark_electrons(setup: Setup, seed: int) -> np.ndarray | None:
+    """Dark current [e-/s] of every pixel, shape (ny, nx): the hot pixels' rates, 0 elsewhere; None if none."""
+    index, rate = dark_current_hot_pixels(setup, seed)
+    if not index.size:
+        return None
+    nx, ny = setup.camera.resolution
+    out = np.zeros(nx * ny)
+    out[index] = rate
+    return out.reshape(ny, nx)
+
+
+def pose_electron_rate(setup: Setup, pose: int, seed: int, channel, illumination) -> tuple[np.ndarray, int | None]:
+    """Mean photo-electrons per second of one pose [e-/s], (ny, nx), and its edge-pixel count
+    (None on the plain centre path), through the plan's rendering path and PSF."""
+    plan = setup.plan
+    scene = setup.poses[pose].scene
+    if plan.rendering.path == "center" and plan.sensor.psf_sigma_px == 0.0:
+        rate = _electron_rate(scene, setup.camera, setup.sensor, channel, jnp.asarray(illumination))
+        if plan.receiver_cosine_exponent != 1.0:
+            rate = rate * non_lambertian_factor(scene, setup.camera, plan.receiver_cosine_exponent)
+        return np.asarray(rate), None
+    image = realistic.render_pose(scene, setup.camera, plan.rendering, plan.sensor.psf_sigma_px,
+                                  plan.receiver_cosine_exponent, seed, pose, light_center(scene))
+    rate = mean_electrons(setup.sensor, jnp.asarray(image.radiance), 1.0, channel, jnp.asarray(illumination))
+    return np.asarray(rate), (None if plan.rendering.path == "center" else image.edge_pixels)
+
+
 def frame_key(seed: int, frame_index: int) -> jax.Array:
     """The noise key of one frame: the seed's key folded with the frame number."""
     return jax.random.fold_in(jax.random.PRNGKey(seed), frame_index)
 
 
-def render_frames(setup: Setup, seed: int, progress: Progress | None = None, illumination=None):
-    """Yield (frame, mosaic uint16 (ny, nx)) for every frame of the set-up, in order.
+def render_frames(setup: Setup, seed: int, progress: Progress | None = None, illumination=None,
+                  edge_pixels: list | None = None):
+    """Yield (frame, mosaic uint16 (ny, nx)) for every light frame of the set-up, in order.
 
-    ``illumination``: the set-up's relative illumination map, if the caller has it already.
+    Each frame draws its noise from ``rate t g_prnu + dark t`` mean electrons
+    (the pose's light rate, the PRNU gain map, the dark current), then adds
+    the fixed-offset hot pixels (clipped at white).
+
+    Args:
+        illumination: the set-up's relative illumination map, if the caller has it already.
+        edge_pixels: if a list, each pose's edge-pixel count (None on the
+            centre path) is appended to it as the pose is rendered.
     """
     nx, ny = setup.camera.resolution
     channel = jnp.asarray(cfa_channels(setup.plan.sensor.cfa_pattern, (ny, nx)))
     if illumination is None:
         illumination, _ = illumination_map(setup)
-    hot_index, hot_offset = hot_pixels(setup, seed)
-    white = setup.plan.sensor.white_level_dn
+    gain = prnu_gain(setup, seed)
+    dark = dark_electrons(setup, seed)
     rate, rate_pose = None, None
     for frame in setup.frames:
         if frame.pose != rate_pose:
-            scene = setup.poses[frame.pose].scene
-            rate = _electron_rate(scene, setup.camera, setup.sensor, channel, jnp.asarray(illumination))
-            if setup.plan.receiver_cosine_exponent != 1.0:
-                rate = rate * non_lambertian_factor(scene, setup.camera, setup.plan.receiver_cosine_exponent)
+            rate, edges = pose_electron_rate(setup, frame.pose, seed, channel, illumination)
+            if gain is not None:
+                rate = rate * gain
+            if edge_pixels is not None:
+                edge_pixels.append(edges)
             rate_pose = frame.pose
-        raw = np.array(_draw(frame_key(seed, frame.index), setup.sensor, rate * frame.exposure_time_s)).reshape(-1)
-        raw[hot_index] = np.minimum(raw[hot_index] + hot_offset, white)
-        yield frame, raw.reshape(ny, nx).astype(np.uint16)
+        electrons = rate * frame.exposure_time_s
+        if dark is not None:
+            electrons = electrons + dark * frame.exposure_time_s
+        yield frame, _raw_frame(setup, seed, frame, electrons)
         if progress is not None:
             progress(frame.index + 1, len(setup.frames), frame.file)
+
+
+def render_dark_frames(setup: Setup, seed: int):
+    """Yield (frame, mosaic uint16 (ny, nx)) for every dark frame: no light, only the dark current
+    (with its shot noise), read noise, quantisation and the fixed-offset hot pixels."""
+    nx, ny = setup.camera.resolution
+    dark = dark_electrons(setup, seed)
+    for frame in setup.dark_frames:
+        electrons = np.zeros((ny, nx)) if dark is None else dark * frame.exposure_time_s
+        yield frame, _raw_frame(setup, seed, frame, electrons)
+
+
+def _raw_frame(setup: Setup, seed: int, frame: FramePlan, electrons) -> np.ndarray:
+    nx, ny = setup.camera.resolution
+    hot_index, hot_offset = hot_pixels(setup, seed)
+    raw = np.array(_draw(frame_key(seed, frame.index), setup.sensor, jnp.asarray(electrons))).reshape(-1)
+    raw[hot_index] = np.minimum(raw[hot_index] + hot_offset, setup.plan.sensor.white_level_dn)
+    return raw.reshape(ny, nx).astype(np.uint16)
 
 
 def non_lambertian_factor(scene: Scene, camera: PinholeCamera, exponent: float) -> np.ndarray:
@@ -366,9 +459,13 @@ def write_capture(directory, setup: Setup, seed: int, plan_data: dict | None = N
     os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes it private; give it a normal directory's mode
     try:
         (staging / FRAMES_DIR).mkdir()
+        if setup.dark_frames:
+            (staging / DARK_DIR).mkdir()
         illumination, flat = illumination_map(setup)
         metadata = dng_metadata(setup, setup.frames[0].exposure_time_s)
-        for frame, mosaic in render_frames(setup, seed, progress, illumination):
+        edge_pixels = []
+        frames = render_frames(setup, seed, progress, illumination, edge_pixels)
+        for frame, mosaic in itertools.chain(frames, render_dark_frames(setup, seed)):
             frame_metadata = dataclasses.replace(metadata, exposure_time_s=frame.exposure_time_s)
             write_dng(str(staging / frame.file), mosaic, frame_metadata)
             if setup.plan.write_tiff:
@@ -376,7 +473,7 @@ def write_capture(directory, setup: Setup, seed: int, plan_data: dict | None = N
         if flat is not None:
             np.save(staging / FLAT_FIELD_FILE, flat.astype(np.float32), allow_pickle=False)
         _write_json(staging / CAPTURE_FILE, capture_document(setup, flat is not None))
-        _write_json(staging / TRUTH_FILE, truth_document(setup, seed, plan_data))
+        _write_json(staging / TRUTH_FILE, truth_document(setup, seed, plan_data, edge_pixels))
         replace_directory(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -430,7 +527,18 @@ def capture_document(setup: Setup, has_flat_field: bool) -> dict:
         if plan.write_tiff:
             record["tiff"] = _tiff_name(frame)
         frames.append(record)
-    return {
+    sensor = {
+        "cfa_pattern": s.cfa_pattern, "bit_depth": s.bit_depth, "black_level_dn": s.black_level_dn,
+        "white_level_dn": s.white_level_dn, "gain_e_per_dn": s.gain_e_per_dn, "read_noise_e": s.read_noise_e,
+        "iso": s.iso, "responsivity": [float(k) for k in np.asarray(setup.sensor.responsivity)],
+    }
+    if s.prnu_rms > 0.0:
+        sensor["prnu_rms"] = s.prnu_rms
+    optics = {"f_number": s.f_number, "relative_illumination": s.relative_illumination,
+              "flat_field": FLAT_FIELD_FILE if has_flat_field else None}
+    if s.psf_sigma_px > 0.0:
+        optics["psf_sigma_px"] = s.psf_sigma_px
+    document = {
         "format_version": FORMAT_VERSION,
         "kind": "shadowfit.capture",
         "description": plan.description,
@@ -441,24 +549,50 @@ def capture_document(setup: Setup, has_flat_field: bool) -> dict:
             "focal_length_m": camera.focal_length_m, "sensor_size_m": list(camera.sensor_size_m),
             "resolution_px": list(camera.resolution),
         },
-        "sensor": {
-            "cfa_pattern": s.cfa_pattern, "bit_depth": s.bit_depth, "black_level_dn": s.black_level_dn,
-            "white_level_dn": s.white_level_dn, "gain_e_per_dn": s.gain_e_per_dn, "read_noise_e": s.read_noise_e,
-            "iso": s.iso, "responsivity": [float(k) for k in np.asarray(setup.sensor.responsivity)],
-        },
-        "optics": {"f_number": s.f_number, "relative_illumination": s.relative_illumination,
-                   "flat_field": FLAT_FIELD_FILE if has_flat_field else None},
+        "sensor": sensor,
+        "optics": optics,
         "unknown": list(setup.unknown),
         "scene": _scene_as_known(setup.scene, setup.unknown),
         "poses": poses,
         "frames": frames,
     }
+    if setup.dark_frames:
+        document["dark_frames"] = [
+            {"file": f.file, "exposure_time_s": f.exposure_time_s, "iso": s.iso,
+             **({"tiff": _tiff_name(f)} if plan.write_tiff else {})} for f in setup.dark_frames]
+    return document
 
 
-def truth_document(setup: Setup, seed: int, plan_data: dict | None) -> dict:
-    """The truth.json document: every true parameter of the synthesis."""
+def rendering_record(setup: Setup, edge_pixels: list | None = None) -> dict:
+    """truth.json's ``rendering``: the path, its sample counts, the PSF and the stated (measured) error.
+
+    Args:
+        edge_pixels: each pose's edge-pixel count, as :func:`render_frames` records it (None: not
+            rendered, written as null).
+    """
+    r = setup.plan.rendering
+    record = {"path": r.path, "psf_sigma_px": setup.plan.sensor.psf_sigma_px}
+    if r.path == "center":
+        record.update(smooth_samples=1, edge_samples=None, edge_pixels=None,
+                      stated_error="centre sample: no footprint integration (the fitter's own approximation)")
+        return record
+    counts = None if edge_pixels is None else [None if c is None else int(c) for c in edge_pixels]
+    record.update(smooth_samples=r.smooth_samples, edge_samples=r.edge_samples, edge_pixels=counts,
+                  psf_margin_px=realistic.psf_margin(setup.plan.sensor.psf_sigma_px),
+                  stated_error=realistic.stated_error(r.smooth_samples, r.edge_samples))
+    if r.path == "monte_carlo":
+        record.update(monte_carlo_method=r.monte_carlo_method, monte_carlo_samples=r.monte_carlo_samples)
+    return record
+
+
+def truth_document(setup: Setup, seed: int, plan_data: dict | None, edge_pixels: list | None = None) -> dict:
+    """The truth.json document: every true parameter of the synthesis.
+
+    ``edge_pixels``: each pose's edge-pixel count from :func:`render_frames` (for ``rendering``).
+    """
     s = setup.plan.sensor
     hot_index, hot_offset = hot_pixels(setup, seed)
+    dark_index, dark_rate = dark_current_hot_pixels(setup, seed)
     nx, _ = setup.camera.resolution
     return {
         "format_version": FORMAT_VERSION,
@@ -471,5 +605,9 @@ def truth_document(setup: Setup, seed: int, plan_data: dict | None) -> dict:
                    "pixel_area_m2": setup.plan.camera.pixel_area_m2},
         "hot_pixels": {"rows": (hot_index // nx).tolist(), "cols": (hot_index % nx).tolist(),
                        "offset_dn": hot_offset.tolist()},
+        "dark_current_hot_pixels": {"rows": (dark_index // nx).tolist(), "cols": (dark_index % nx).tolist(),
+                                    "rate_e_per_s": dark_rate.tolist()},
+        "dark_frames": [{"file": f.file, "exposure_time_s": f.exposure_time_s} for f in setup.dark_frames],
+        "rendering": rendering_record(setup, edge_pixels),
         "plan": plan_data,
     }

@@ -31,6 +31,15 @@ RELATIVE_ILLUMINATION = ("cos4", "none")
 MAX_BIT_DEPTH = 16  # bits: DNG frames are stored as 16-bit samples
 MAX_TILT_DEG = 89.0  # deg: |tilt| at or beyond the grazing limit is refused
 UNKNOWN_FIELDS = ("light.radiance", "light.size", "light.radius", "light.intensity", "receiver.albedo")
+RENDERING_PATHS = ("center", "supersampled", "monte_carlo")
+MONTE_CARLO_METHODS = ("sobol", "stratified", "uniform")  # render.montecarlo methods for any light shape
+MAX_SMOOTH_SAMPLES = 64  # per side: 64^2 = 4096 samples per pixel is already far below any noise
+MAX_EDGE_SAMPLES = 256  # per side: 65536 samples per edge pixel
+MAX_MONTE_CARLO_SAMPLES = 65536  # light samples per footprint point
+MAX_MONTE_CARLO_PIXELS = 128 * 96  # px: the demo camera; the Monte Carlo path costs ~N light samples per point
+MAX_PSF_SIGMA_PX = 8.0  # px: bounds the rendered margin, ceil(4 sigma) px on every side
+DEFAULT_DARK_CURRENT_RATE_E_PER_S = (2.0e4, 2.0e5)  # e-/s: hot pixels of a warm CMOS sensor (see docs/capture.md)
+MAX_PRNU_RMS = 0.5  # [1]: the gain map 1 + prnu_rms z (z standard normal) must stay positive in practice
 
 
 class PlanError(SceneError):
@@ -79,6 +88,11 @@ class SensorPlan:
         relative_illumination: "cos4" or "none".
         flat_field_falloff: a [1] of the extra radial vignetting map
             1 - a (r / r_corner)^2 (0: none).
+        prnu_rms: photo-response non-uniformity [1]: every pixel's light
+            signal is multiplied by a fixed gain 1 + prnu_rms z, z standard
+            normal (drawn once per seed); 0: none.
+        psf_sigma_px: standard deviation [px] of a Gaussian lens PSF that
+            blurs the radiance image (0: none).
         make, model: strings written to the files.
     """
 
@@ -95,6 +109,8 @@ class SensorPlan:
     illuminant: str = "LED-B3"
     relative_illumination: str = "cos4"
     flat_field_falloff: float = 0.0
+    prnu_rms: float = 0.0
+    psf_sigma_px: float = 0.0
     make: str = "shadowfit"
     model: str = "synthetic"
 
@@ -118,6 +134,31 @@ class SeriesPlan:
 
 
 @dataclasses.dataclass(frozen=True)
+class RenderingPlan:
+    """How each pixel's radiance is computed (numerics only; the physics is in the sensor section).
+
+    Attributes:
+        path: "center" (the radiance at the pixel centre, as the fitter's
+            measurement model samples it), "supersampled" (the average over
+            the pixel square, see :mod:`data_synth.realistic`) or
+            "monte_carlo" (as "supersampled", with the irradiance of every
+            footprint point from :func:`render.montecarlo.irradiance_mc`).
+        smooth_samples: S [1]: an S x S grid of midpoints per pixel.
+        edge_samples: E [1]: pixels whose S x S samples (or those of the
+            lattice cells around them) see different things get E x E
+            stratified-jittered samples.
+        monte_carlo_method: a :mod:`render.montecarlo` method.
+        monte_carlo_samples: light samples N [1] per footprint point.
+    """
+
+    path: str = "center"
+    smooth_samples: int = 4
+    edge_samples: int = 32
+    monte_carlo_method: str = "sobol"
+    monte_carlo_samples: int = 256
+
+
+@dataclasses.dataclass(frozen=True)
 class CapturePlan:
     """A checked capture plan.
 
@@ -128,7 +169,14 @@ class CapturePlan:
         series: further series, in the fixed order light_distance,
             light_tilt, receiver_tilt (whatever their order in the file).
         fiducials_st_m: receiver-plane fiducial points (s, t) [m], shape (F, 2).
-        hot_pixel_fraction: fraction [1] of pixels that are hot.
+        hot_pixel_fraction: fraction [1] of pixels that are hot with a fixed
+            offset (the same DN in every frame).
+        dark_current_hot_pixel_fraction: fraction [1] of pixels with a
+            large dark current: their excess signal is rate * t.
+        dark_current_hot_pixel_rate_e_per_s: (low, high) [e-/s]: the rates
+            are log-uniform in this range.
+        dark_frames_s: exposure times [s] of the lens-capped dark frames.
+        rendering: how the radiance of a pixel is computed.
         unknown: scene fields the experimenter does not know (written as
             null in capture.json); None: the light's emission and size and
             the receiver's albedo (see :func:`data_synth.capture.unknown_fields`).
@@ -147,6 +195,10 @@ class CapturePlan:
     series: tuple[SeriesPlan, ...] = ()
     fiducials_st_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
     hot_pixel_fraction: float = 0.0
+    dark_current_hot_pixel_fraction: float = 0.0
+    dark_current_hot_pixel_rate_e_per_s: tuple[float, float] = DEFAULT_DARK_CURRENT_RATE_E_PER_S
+    dark_frames_s: tuple[float, ...] = ()
+    rendering: RenderingPlan = RenderingPlan()
     unknown: tuple[str, ...] | None = None
     write_tiff: bool = False
     receiver_cosine_exponent: float = 1.0
@@ -193,7 +245,8 @@ def _plan(data) -> CapturePlan:
     fields.object_keys(data, "plan", required=("camera", "exposures_s"),
                        optional=("format_version", "description", "sensor", "series", "fiducials_st_m",
                                  "hot_pixel_fraction", "unknown", "write_tiff",
-                                 "receiver_cosine_exponent"))
+                                 "receiver_cosine_exponent", "dark_current_hot_pixel_fraction",
+                                 "dark_current_hot_pixel_rate_e_per_s", "dark_frames", "rendering"))
     if "format_version" in data:
         version = data["format_version"]
         if isinstance(version, bool) or version != FORMAT_VERSION:
@@ -209,6 +262,16 @@ def _plan(data) -> CapturePlan:
     hot = fields.number(data.get("hot_pixel_fraction", 0.0), "plan.hot_pixel_fraction", "")
     if not 0.0 <= hot < 1.0:
         raise PlanError(f"plan.hot_pixel_fraction must be in [0, 1), got {fields.show(data['hot_pixel_fraction'])}")
+    dark_hot = fields.number(data.get("dark_current_hot_pixel_fraction", 0.0),
+                             "plan.dark_current_hot_pixel_fraction", "")
+    if not 0.0 <= dark_hot < 1.0 - hot:
+        raise PlanError(f"plan.dark_current_hot_pixel_fraction must be in [0, 1 - hot_pixel_fraction) = "
+                        f"[0, {1.0 - hot:g}), got {fields.show(data['dark_current_hot_pixel_fraction'])}")
+    rates = _rate_range(data.get("dark_current_hot_pixel_rate_e_per_s", list(DEFAULT_DARK_CURRENT_RATE_E_PER_S)),
+                        "plan.dark_current_hot_pixel_rate_e_per_s")
+    dark_frames = _exposures(data["dark_frames"], "plan.dark_frames", allow_empty=True) if "dark_frames" in data else ()
+    camera = _camera(data["camera"], "plan.camera")
+    rendering = _rendering(data.get("rendering", {}), "plan.rendering", camera)
     unknown = tuple(_unknown(data["unknown"])) if "unknown" in data else None
     write_tiff = data.get("write_tiff", False)
     if not isinstance(write_tiff, bool):
@@ -219,11 +282,12 @@ def _plan(data) -> CapturePlan:
     bracket = _exposures(data["exposures_s"], "plan.exposures_s")
     listed = [_series(kind, series[kind], f"plan.series.{kind}") for kind in SERIES_KINDS if kind in series]
     return CapturePlan(
-        camera=_camera(data["camera"], "plan.camera"),
+        camera=camera,
         sensor=_sensor(data.get("sensor", {}), "plan.sensor"),
         exposures_s=bracket,
         series=tuple(s if s.exposures_s else dataclasses.replace(s, exposures_s=bracket) for s in listed),
-        fiducials_st_m=fiducials_st, hot_pixel_fraction=hot, unknown=unknown,
+        fiducials_st_m=fiducials_st, hot_pixel_fraction=hot, dark_current_hot_pixel_fraction=dark_hot,
+        dark_current_hot_pixel_rate_e_per_s=rates, dark_frames_s=dark_frames, rendering=rendering, unknown=unknown,
         write_tiff=write_tiff, receiver_cosine_exponent=exponent, description=description,
     )
 
@@ -286,6 +350,14 @@ def _sensor(data, path) -> SensorPlan:
     falloff = fields.number(merged["flat_field_falloff"], f"{path}.flat_field_falloff", "")
     if not 0.0 <= falloff < 1.0:
         raise PlanError(f"{path}.flat_field_falloff must be in [0, 1), got {fields.show(falloff)}")
+    prnu = fields.number(merged["prnu_rms"], f"{path}.prnu_rms", "")
+    if not 0.0 <= prnu <= MAX_PRNU_RMS:
+        raise PlanError(f"{path}.prnu_rms must be in [0, {MAX_PRNU_RMS:g}] (a fraction of the signal), "
+                        f"got {fields.show(merged['prnu_rms'])}")
+    psf = fields.number(merged["psf_sigma_px"], f"{path}.psf_sigma_px", "px")
+    if not 0.0 <= psf <= MAX_PSF_SIGMA_PX:
+        raise PlanError(f"{path}.psf_sigma_px must be in [0, {MAX_PSF_SIGMA_PX:g}] px, "
+                        f"got {fields.show(merged['psf_sigma_px'])} px")
     if merged["relative_illumination"] not in RELATIVE_ILLUMINATION:
         raise PlanError(f"{path}.relative_illumination must be one of {', '.join(RELATIVE_ILLUMINATION)}, "
                         f"got {fields.show(merged['relative_illumination'])}")
@@ -306,8 +378,39 @@ def _sensor(data, path) -> SensorPlan:
         f_number=fields.positive(merged["f_number"], f"{path}.f_number", ""),
         peak_quantum_efficiency=qe, spectral_sensitivities=merged["spectral_sensitivities"],
         illuminant=merged["illuminant"], relative_illumination=merged["relative_illumination"],
-        flat_field_falloff=falloff, make=merged["make"], model=merged["model"],
+        flat_field_falloff=falloff, prnu_rms=prnu, psf_sigma_px=psf, make=merged["make"], model=merged["model"],
     )
+
+
+def _rendering(data, path, camera: CameraPlan) -> RenderingPlan:
+    defaults = RenderingPlan()
+    names = [f.name for f in dataclasses.fields(RenderingPlan)]
+    fields.object_keys(data, path, required=(), optional=names)
+    merged = {name: data.get(name, getattr(defaults, name)) for name in names}
+    if merged["path"] not in RENDERING_PATHS:
+        raise PlanError(f"{path}.path must be one of {', '.join(RENDERING_PATHS)}, got {fields.show(merged['path'])}")
+    smooth = _integer(merged["smooth_samples"], f"{path}.smooth_samples", "samples per side", low=1,
+                      high=MAX_SMOOTH_SAMPLES)
+    edge = _integer(merged["edge_samples"], f"{path}.edge_samples", "samples per side", low=1, high=MAX_EDGE_SAMPLES)
+    if merged["monte_carlo_method"] not in MONTE_CARLO_METHODS:
+        raise PlanError(f"{path}.monte_carlo_method must be one of {', '.join(MONTE_CARLO_METHODS)}, "
+                        f"got {fields.show(merged['monte_carlo_method'])}")
+    samples = _integer(merged["monte_carlo_samples"], f"{path}.monte_carlo_samples", "light samples", low=1,
+                       high=MAX_MONTE_CARLO_SAMPLES)
+    nx, ny = camera.resolution
+    if merged["path"] == "monte_carlo" and nx * ny > MAX_MONTE_CARLO_PIXELS:
+        raise PlanError(f"{path}.path \"monte_carlo\" is limited to {MAX_MONTE_CARLO_PIXELS} px (it is slow), "
+                        f"got {nx} x {ny} = {nx * ny} px; use \"supersampled\"")
+    return RenderingPlan(path=merged["path"], smooth_samples=smooth, edge_samples=edge,
+                         monte_carlo_method=merged["monte_carlo_method"], monte_carlo_samples=samples)
+
+
+def _rate_range(value, path) -> tuple[float, float]:
+    items = fields.sequence(value, path, 2, "numbers in e-/s (low, high)")
+    low, high = (fields.positive(v, f"{path}[{k}]", "e-/s") for k, v in enumerate(items))
+    if not low <= high:
+        raise PlanError(f"{path} must be (low, high) with low <= high, got {fields.show(value)} e-/s")
+    return (low, high)
 
 
 def _series(kind, data, path) -> SeriesPlan:
@@ -324,9 +427,9 @@ def _series(kind, data, path) -> SeriesPlan:
     return SeriesPlan(kind=kind, values=values, exposures_s=exposures)
 
 
-def _exposures(value, path) -> tuple[float, ...]:
+def _exposures(value, path, allow_empty=False) -> tuple[float, ...]:
     items = fields.list_of(value, path)
-    if not items:
+    if not items and not allow_empty:
         raise PlanError(f"{path} must list at least one exposure time in s, got []")
     return tuple(fields.positive(v, f"{path}[{k}]", "s") for k, v in enumerate(items))
 

@@ -1,6 +1,8 @@
 """Synthetic captures for the fitting tests, written through data_synth and DNG.
 
-Every fit in tests/fit shares one structure (4 frames of 96 x 64 px, free
+The frames are rendered by the supersampled path (each pixel the average of the centre-ray
+radiance over 4 x 4 midpoints, 32 x 32 jittered samples where the pixel holds an edge), a more
+faithful and independent path than the fit's footprint model. Every fit in tests/fit shares one structure (4 frames of 96 x 64 px, free
 radiance, size, albedo and light position), so its solver compiles once
 per test process.
 """
@@ -27,6 +29,8 @@ PLAN = {
     "exposures_s": [0.001, 0.002, 0.004, 0.008],
     "hot_pixel_fraction": 0.001,
     "fiducials_st_m": [[-0.4, -0.3], [0.4, -0.3], [0.4, 0.5], [-0.4, 0.5]],
+    # Pixels integrate over their square (data_synth.realistic), not the fit's own model.
+    "rendering": {"path": "supersampled", "smooth_samples": 4, "edge_samples": 32},
 }
 
 
