@@ -21,7 +21,7 @@ from render.irradiance import (
 )
 from render.montecarlo import irradiance_mc, irradiance_mc_with_error
 from render.coverage import square_overlap
-from render.measurement import footprint_radiance, pixel_radiance
+from render.measurement import footprint_radiance, pixel_radiance, shadow_kink_in_footprint
 from render.psf import gaussian_psf, psf_radius_px
 from render.raytrace import segment_visible, visible
 from render.sensor import Sensor
@@ -51,6 +51,7 @@ __all__ = [
     "box_face_normals", "default_receiver", "receiver_points", "albedo_at",
     "rect_vertices", "rectangle_corners",
     "irradiance_mc", "irradiance_mc_with_error", "visible", "segment_visible",
-    "PinholeCamera", "look_at", "Sensor", "pixel_radiance", "footprint_radiance", "square_overlap",
+    "PinholeCamera", "look_at", "Sensor", "pixel_radiance", "footprint_radiance", "shadow_kink_in_footprint",
+    "square_overlap",
     "gaussian_psf", "psf_radius_px",
 ]

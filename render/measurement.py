@@ -16,6 +16,8 @@ along the pixel-centre ray only. :func:`footprint_radiance` averages it over
 the pixel's square (the footprint): the smooth irradiance by Gauss-Legendre
 nodes and a linear fit, the albedo edges of reference patches and the
 silhouettes of occluders by exact polygon coverage (:mod:`render.coverage`).
+:func:`shadow_kink_in_footprint` flags the footprints that a kink of the
+shadowed irradiance may cross, where that rule is least accurate.
 
 This module is shared by :mod:`data_synth`, which draws noisy frames from it,
 and :mod:`fit`, which fits the scene to measured frames through it.
@@ -30,11 +32,12 @@ import numpy as np
 
 from render.camera import PinholeCamera, apply_homography, cos4_falloff, pixel_to_receiver, project
 from render.coverage import square_overlap
-from render.irradiance import irradiance, radiance
+from render.irradiance import DISK_SHADOW_SIDES, _disk_polygons, irradiance, radiance
 from render.quadrature import gauss_legendre
-from render.raytrace import visible
-from render.scene import Receiver, Scene, receiver_points
-from render.shadow import occluder_pieces
+from render.raytrace import default_t_eps, polygon_halfspaces, segment_hits, split_components, visible
+from render.scene import (BoxOccluder, DiskLight, PointLight, PolygonLight, Receiver, RectLight, Scene,
+                          receiver_points, rect_vertices)
+from render.shadow import occluder_corners, occluder_pieces
 from render.sensor import Sensor, mean_electrons
 
 Array = jax.Array
@@ -187,7 +190,8 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     (gradient jump) w^2 / order^2: about 4e-3 of the brightest pixel at
     order 2 in the capture scene of tests/render/test_footprint.py, against
     5e-5 of the pixel's value in smooth footprints and 8e-5 of the
-    brightest at patch borders and silhouettes.
+    brightest at patch borders and silhouettes. :func:`shadow_kink_in_footprint`
+    flags the footprints such a kink may cross, to leave out of a fit.
 
     The exact treatment covers a footprint in which, after removing what
     is fully covered (a patch covered by a later, full patch; everything
@@ -406,3 +410,220 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     exact_value = jnp.where(hidden_full, 0.0, exact_value)
     value = jnp.where(valid, exact_value, node_average)
     return value.reshape(shape), valid.reshape(shape)
+
+
+# ---------------------------------------------------------------- kinks of the irradiance
+
+# Default sample points per axis of shadow_kink_in_footprint (corners, edge midpoints, centre).
+KINK_SAMPLES = 3
+# A shadow vertex within this fraction of the width outside a footprint still flags it [1].
+KINK_VERTEX_MARGIN = 1e-3
+
+
+def _shadow_polygon(light, disk_shadow_sides: int):
+    """Vertices (K, 3) [m] of the light polygon whose shadows E is made of, and its unit normal.
+
+    A disk light's shadows are those of its equal-area polygon (as in
+    :func:`render.irradiance.irradiance`); a point light is one vertex and
+    has no normal (None).
+    """
+    if isinstance(light, RectLight):
+        return rect_vertices(light), light.normal
+    if isinstance(light, PolygonLight):
+        return light.vertices, None
+    if isinstance(light, DiskLight):
+        inner, _ = _disk_polygons(light, disk_shadow_sides)
+        return light.center + inner, light.normal
+    if isinstance(light, PointLight):
+        return light.position[None, :], None
+    raise TypeError(f"unknown light type {type(light).__name__}")
+
+
+def _occluder_edges(occluder, corners):
+    """The edges of an occluder as pairs of rows of ``corners`` (occluder_corners order)."""
+    count = corners.shape[0]
+    if isinstance(occluder, BoxOccluder):  # corners differing in one sign of itertools.product
+        return [(i, j) for i in range(count) for j in range(i + 1, count) if bin(i ^ j).count("1") == 1]
+    return [(i, (i + 1) % count) for i in range(count)]
+
+
+def shadow_kink_in_footprint(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0,
+                             receiver_from_pixel=None, samples: int = KINK_SAMPLES,
+                             disk_shadow_sides: int = DISK_SHADOW_SIDES) -> Array:
+    """Where a kink of the shadowed irradiance E may cross square pixel footprints (a mask).
+
+    E is smooth except across the event lines of the soft shadows, where its
+    derivatives jump (a gradient jump where an occluder edge is seen
+    parallel to a light edge, the penumbra and umbra borders of a plate
+    under a square light) and where :func:`footprint_radiance`'s polynomial
+    rule is in error to first order in the footprint's width. Every such
+    line is a border of one of these convex regions of the receiver plane
+    (classified per receiver point x):
+
+    * EV events: for each light vertex v and occluder o, whether o meets
+      the segment x -> v (o's shadow cast from v; for a point light, its
+      hard shadow, where E itself jumps);
+    * VE events: for each occluder vertex q, whether the line from x
+      through q, beyond q, meets the light polygon (the light cast through
+      q; polygon and rect lights only);
+    * EE events between two occluders a != b (their parallel edges): for
+      each vertex q of a, whether the line from x through q meets the
+      light and, before it, b.
+
+    The (K, 3) light vertices are a rect or polygon light's corners, a disk
+    light's equal-area polygon of ``disk_shadow_sides`` sides (whose shadows
+    :func:`render.irradiance.irradiance` subtracts), a point light's position.
+
+    A footprint is flagged where the regions' membership is not the same at
+    all of its samples x samples points (a grid over the square including
+    its corners and edge midpoints), or where a vertex of an EV or VE
+    region lies in it (within KINK_VERTEX_MARGIN of the width): the points
+    v + t (q - v), t >= 1, where the line from a light vertex v through an
+    occluder vertex q meets the receiver plane, and the points where an
+    occluder's edges pierce the receiver plane. Since the EV and VE regions
+    are convex and the footprint is the convex hull of its corners, a
+    region that holds every sample holds the whole footprint; one that meets
+    the footprint but holds no sample and has no vertex in it is a sliver
+    narrower than the sample spacing w / (samples - 1) along the footprint's
+    border (an occluder seen nearly edge-on from a light vertex). That, and
+    the EE regions (intersections of two such regions, sampled only), are
+    the residual risk of a missed kink.
+
+    Only kinks caused by occluders are flagged: the light's plane crossing
+    the receiver's horizon is not. Where a sample ray misses the receiver
+    plane (``footprint_radiance`` then marks the footprint invalid) the
+    footprint is flagged. A scene without occluders is all False.
+
+    Args:
+        scene: the scene.
+        camera: the camera; may be None when ``receiver_from_pixel`` is given.
+        x, y: footprint centres [px], broadcastable arrays.
+        width_px: footprint width w [px], > 0, scalar or broadcastable to x.
+        receiver_from_pixel: None (rays from the camera), or a homography
+            (3, 3) from pixel (x, y, 1) to receiver (s, t, 1) [m], as in
+            :func:`footprint_radiance`.
+        samples: sample points per axis (static Python int >= 2).
+        disk_shadow_sides: sides of a disk light's shadow polygon (static).
+
+    Returns:
+        Boolean mask, shape broadcast(x, y).shape: True where a kink may
+        cross the footprint. No gradient (a mask); jits.
+
+    Raises:
+        ValueError: if ``samples`` is not an int >= 2, or if both ``camera``
+            and ``receiver_from_pixel`` are None.
+    """
+    if not isinstance(samples, (int, np.integer)) or isinstance(samples, bool) or samples < 2:
+        raise ValueError(f"shadow_kink_in_footprint: samples must be an int >= 2, got {samples!r}")
+    if camera is None and receiver_from_pixel is None:
+        raise ValueError("shadow_kink_in_footprint: give a camera or receiver_from_pixel, got neither")
+    receiver = scene.receiver
+    inputs = [receiver.origin, x, y]
+    inputs += [camera.position] if receiver_from_pixel is None else [receiver_from_pixel]
+    dtype = _float_dtype(*inputs)
+    x, y = jnp.broadcast_arrays(jnp.asarray(x, dtype), jnp.asarray(y, dtype))
+    shape = x.shape
+    occluders = tuple(scene.occluders)
+    if not occluders:
+        return jnp.zeros(shape, bool)
+    width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
+    x, y = x.reshape(-1), y.reshape(-1)
+    half = 0.5 * width
+
+    # Sample points, (N, S) with S = samples^2, and their receiver points.
+    offsets = np.linspace(-0.5, 0.5, int(samples))
+    grid_x, grid_y = (jnp.asarray(g.ravel(), dtype) for g in np.meshgrid(offsets, offsets, indexing="ij"))
+    sample_x = x[:, None] + width[:, None] * grid_x
+    sample_y = y[:, None] + width[:, None] * grid_y
+    if receiver_from_pixel is None:
+        _, points, hits = pixel_to_receiver(camera, receiver, sample_x, sample_y)
+        in_view = jnp.all(hits, axis=-1)
+    else:
+        h = jnp.asarray(receiver_from_pixel, dtype)
+        w_center = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+        w_samples = h[2, 0] * sample_x + h[2, 1] * sample_y + h[2, 2]
+        st = apply_homography(h, jnp.stack([sample_x, sample_y], axis=-1))
+        hits = jnp.all(jnp.isfinite(st), axis=-1)
+        in_view = jnp.all(hits & (w_samples * w_center[:, None] > 0), axis=-1)
+        st = jnp.where(hits[..., None], st, 0.0)
+        points = receiver_points(receiver, st[..., 0], st[..., 1])
+    points = jnp.where(hits[..., None], points, receiver.origin)
+    p = split_components(points)  # Vec3 of (N, S)
+    t_eps = default_t_eps(dtype)
+
+    def mixed(bit):
+        """Whether a region holds some but not all samples of each footprint, (N,)."""
+        return jnp.any(bit, axis=-1) & ~jnp.all(bit, axis=-1)
+
+    light_vertices, light_normal = _shadow_polygon(scene.light, int(disk_shadow_sides))
+    flagged = ~in_view
+
+    # EV regions: o meets the segment x -> v. Loops over vertices are scans: one compiled body.
+    def ev_step(flag, vertex):
+        target = tuple(jnp.broadcast_to(vertex[k], p[k].shape) for k in range(3))
+        for occluder in occluders:
+            flag = flag | mixed(segment_hits(occluder, p, target, t_eps))
+        return flag, None
+
+    flagged, _ = jax.lax.scan(ev_step, flagged, light_vertices)
+    corners = [occluder_corners(occluder) for occluder in occluders]
+    if not isinstance(scene.light, PointLight):
+        # VE regions: the line x -> q meets the light's plane beyond q, inside the light.
+        light_normal, light_offset, edge_normals, edge_offsets = polygon_halfspaces(light_vertices, light_normal)
+        height_x = light_normal[0] * p[0] + light_normal[1] * p[1] + light_normal[2] * p[2] - light_offset
+
+        for a, corners_a in enumerate(corners):
+            def ve_step(flag, q):
+                height_q = jnp.dot(light_normal, q) - light_offset
+                beyond = (height_x * height_q > 0) & (jnp.abs(height_q) < jnp.abs(height_x))
+                t = height_x / jnp.where(beyond, height_x - height_q, 1.0)
+                crossing = tuple(p[k] + t * (q[k] - p[k]) for k in range(3))
+
+                def inside_light(hit, edge):
+                    m, e = edge
+                    return hit & (m[0] * crossing[0] + m[1] * crossing[1] + m[2] * crossing[2] >= e), None
+
+                hit, _ = jax.lax.scan(inside_light, beyond, (edge_normals, edge_offsets))
+                flag = flag | mixed(hit)
+                # EE regions: b lies on that line in front of the light.
+                for b, occluder_b in enumerate(occluders):
+                    if b != a:
+                        flag = flag | mixed(hit & segment_hits(occluder_b, p, crossing, t_eps))
+                return flag, None
+
+            flagged, _ = jax.lax.scan(ve_step, flagged, corners_a)
+
+    # The regions' vertices: v + t (q - v) on the receiver plane for t >= 1, and pierce points.
+    height_v = (light_vertices - receiver.origin) @ receiver.normal  # (K,)
+    vertex_points = []
+    for occluder, corners_o in zip(occluders, corners):
+        height_q = (corners_o - receiver.origin) @ receiver.normal  # (V,)
+        gap = height_v[:, None] - height_q[None, :]
+        onward = ((height_v[:, None] * height_q[None, :] >= 0) & (gap != 0)
+                  & (jnp.abs(height_q)[None, :] <= jnp.abs(height_v)[:, None]))
+        t = height_v[:, None] / jnp.where(onward, gap, 1.0)
+        rays = corners_o[None, :, :] - light_vertices[:, None, :]
+        shadow_vertices = light_vertices[:, None, :] + t[..., None] * rays
+        vertex_points.append(jnp.where(onward[..., None], shadow_vertices, jnp.nan).reshape(-1, 3))
+        for i, j in _occluder_edges(occluder, corners_o):
+            pierce = height_q[i] * height_q[j] < 0
+            s = height_q[i] / jnp.where(pierce, height_q[i] - height_q[j], 1.0)
+            point = corners_o[i] + s * (corners_o[j] - corners_o[i])
+            vertex_points.append(jnp.where(pierce, point, jnp.nan)[None, :])
+    vertex_points = jnp.concatenate(vertex_points, axis=0)  # (M, 3), NaN where absent
+    if receiver_from_pixel is None:
+        vertex_px, depth = project(camera, vertex_points)
+        vertex_px = jnp.where((depth > 0)[:, None], vertex_px, jnp.nan)
+    else:
+        rel = vertex_points - receiver.origin
+        vertex_st = jnp.stack([rel @ receiver.u_axis, rel @ receiver.v_axis], axis=-1)
+        mapped = vertex_st @ jnp.linalg.inv(h)[:, :2].T + jnp.linalg.inv(h)[:, 2]
+        same_side = mapped[:, 2][None, :] * w_center[:, None] > 0  # (N, M): not across the horizon
+        vertex_px = mapped[:, :2] / jnp.where(mapped[:, 2] != 0, mapped[:, 2], 1.0)[:, None]
+    reach = half * (1.0 + KINK_VERTEX_MARGIN)
+    inside = (jnp.abs(vertex_px[None, :, 0] - x[:, None]) <= reach[:, None]) \
+        & (jnp.abs(vertex_px[None, :, 1] - y[:, None]) <= reach[:, None])  # NaN compares False
+    if receiver_from_pixel is not None:
+        inside = inside & same_side
+    flagged = flagged | jnp.any(inside, axis=-1)
+    return flagged.reshape(shape)

@@ -32,12 +32,13 @@ import pytest
 import scipy.ndimage
 from matplotlib.path import Path
 
-from render.camera import look_at, pixel_centers, pixel_to_receiver
+from render.camera import look_at, pixel_centers, pixel_to_receiver, receiver_homography
 from render.coverage import polygon_signed_area, square_overlap
-from render.measurement import footprint_radiance, pixel_radiance
+from render.measurement import footprint_radiance, pixel_radiance, shadow_kink_in_footprint
 from render.psf import gaussian_kernel, gaussian_psf, psf_radius_px
 from render.raytrace import segment_hits_polygon, split_components, visible
 from render.scene import (
+    PointLight,
     QuadOccluder,
     Receiver,
     RectLight,
@@ -72,9 +73,15 @@ SMOOTH_RTOL = 5e-5  # measured 4.3e-5 at order 2 (curved penumbra), 2.7e-5 at or
 EDGE_ATOL = 2e-4  # measured 4.4e-5 against a 17711-point lattice; the 4181-point one adds ~1e-4
 KINK_ATOL = 6e-3  # measured 4.5e-3 at order 2: E's gradient jumps are integrated by the nodes only
 FLOAT32_ATOL = 1e-5
+# Measured on the pixels the kink mask leaves: 8.0e-5 (checked pixels), 8.9e-5 (pixels next to flagged ones),
+# both edge pixels limited by the 4181-point lattice; 1.6e-5 over all 150 of the latter against 28657 points.
+UNFLAGGED_ATOL = 2e-4
+KINK_FLAGGED_MAX = 0.12  # measured 0.092 of the 1200 pixels (110; the test's classification finds 105)
+AT_RISK_SAMPLE = 7  # unflagged pixels next to flagged ones checked against the reference (one chunk)
 
 _footprint = jax.jit(footprint_radiance, static_argnames=("order",))
 _centre = jax.jit(pixel_radiance)
+_kink = jax.jit(shadow_kink_in_footprint, static_argnames=("samples",))
 
 
 def _scene(dtype=jnp.float64, occluder_center=(0.3, 0.1, 0.25)) -> Scene:
@@ -164,7 +171,7 @@ def truth():
     centre = samples[owner.size:owner.size + chosen.size]
     return dict(x=x, y=y, chosen=chosen, reference=reference, edge=edge[chosen], kink=kink[chosen],
                 smooth=smooth[chosen], model=model, valid=np.asarray(valid), centre=centre,
-                counts=(int(edge.sum()), int(kink.sum()), int(smooth.sum())))
+                counts=(int(edge.sum()), int(kink.sum()), int(smooth.sum())), kink_mask=kink)
 
 
 # ---------------------------------------------------------------- coverage
@@ -285,6 +292,86 @@ def test_kink_pixels_known_limitation(truth):
     centre_error = np.abs(truth["centre"] - reference)[kink] / scale
     assert error.max() < KINK_ATOL
     assert centre_error.max() > 3 * error.max()
+
+
+def test_kink_mask_flags_every_kink_pixel(truth):
+    """Recall 1 against the test's own classification (16 x 16 centre samples), few pixels flagged;
+    the homography mapping and float32 give the same mask."""
+    scene, camera = _scene(), _camera()
+    x, y = jnp.asarray(truth["x"]), jnp.asarray(truth["y"])
+    flagged = np.asarray(_kink(scene, camera, x, y))
+    assert flagged.shape == truth["x"].shape and flagged.dtype == bool
+    assert np.all(flagged[truth["kink_mask"]])
+    assert flagged.mean() < KINK_FLAGGED_MAX
+    pixel_from_receiver = receiver_homography(camera, scene.receiver)
+    by_homography = _kink(scene, None, x, y, receiver_from_pixel=jnp.linalg.inv(pixel_from_receiver))
+    np.testing.assert_array_equal(np.asarray(by_homography), flagged)
+    single = _kink(_scene(jnp.float32), _camera(jnp.float32), x.astype(jnp.float32), y.astype(jnp.float32))
+    np.testing.assert_array_equal(np.asarray(single), flagged)
+
+
+def test_unflagged_pixels_match_supersampling(truth):
+    """Leaving out the flagged footprints removes the kink error: the checked pixels that are not
+    flagged, and unflagged pixels next to flagged ones (the most at risk), meet the edge bound."""
+    scene, camera = _scene(), _camera()
+    x, y = truth["x"], truth["y"]
+    flagged = np.asarray(_kink(scene, camera, jnp.asarray(x), jnp.asarray(y)))
+    chosen, reference = truth["chosen"], truth["reference"]
+    scale = reference.max()
+    keep = truth["valid"][chosen] & ~flagged[chosen]
+    assert keep.sum() >= 50 and np.all(flagged[chosen][truth["kink"]])
+    assert np.abs(truth["model"][chosen] - reference)[keep].max() < UNFLAGGED_ATOL * scale
+    # Unflagged pixels with a flagged 8-neighbour, spread along the shadow's borders.
+    ny, nx = RESOLUTION[1], RESOLUTION[0]
+    grid = np.zeros((ny + 2, nx + 2), bool)
+    grid[np.round(y).astype(int) + 1, np.round(x).astype(int) + 1] = flagged
+    near = np.zeros_like(grid)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            near |= np.roll(np.roll(grid, dy, axis=0), dx, axis=1)
+    near = near[np.round(y).astype(int) + 1, np.round(x).astype(int) + 1] & ~flagged
+    at_risk = np.flatnonzero(near)
+    at_risk = at_risk[np.linspace(0, at_risk.size - 1, AT_RISK_SAMPLE).astype(int)]
+    ox, oy = _fibonacci_lattice(LATTICE_INDEX)
+    sx = np.pad((x[at_risk, None] + ox).ravel(), (0, REFERENCE_CHUNK - at_risk.size * ox.size), mode="edge")
+    sy = np.pad((y[at_risk, None] + oy).ravel(), (0, REFERENCE_CHUNK - at_risk.size * oy.size), mode="edge")
+    samples = np.asarray(_centre(scene, camera, jnp.asarray(sx), jnp.asarray(sy))[0])
+    lattice_mean = samples[:at_risk.size * ox.size].reshape(at_risk.size, -1).mean(axis=1)
+    assert np.all(truth["valid"][at_risk])
+    assert np.abs(truth["model"][at_risk] - lattice_mean).max() < UNFLAGGED_ATOL * scale
+
+
+def test_kink_mask_without_reachable_occluders(truth):
+    scene, camera = _scene(), _camera()
+    x, y = jnp.asarray(truth["x"]), jnp.asarray(truth["y"])
+    assert not np.any(np.asarray(_kink(dataclasses.replace(scene, occluders=()), camera, x, y)))
+    # Above the (downward-facing) light: it casts no shadow, and no event line reaches the receiver.
+    behind = _scene(occluder_center=(0.3, 0.1, 1.5))
+    assert not np.any(np.asarray(_kink(behind, camera, x, y)))
+    # Far to the side: its shadow lies outside the view.
+    aside = _scene(occluder_center=(3.0, 0.1, 0.25))
+    assert not np.any(np.asarray(_kink(aside, camera, x, y)))
+
+
+def test_kink_mask_point_light_flags_the_hard_shadow_border(truth):
+    scene = dataclasses.replace(_scene(), light=PointLight(position=jnp.array([0.0, 0.0, 1.0]),
+                                                           intensity=jnp.asarray(10.0)))
+    camera = _camera()
+    x, y = truth["x"], truth["y"]
+    flagged = np.asarray(_kink(scene, camera, jnp.asarray(x), jnp.asarray(y)))
+    o = (np.arange(CLASS_GRID) + 0.5) / CLASS_GRID - 0.5
+    _, points, _ = pixel_to_receiver(camera, scene.receiver, jnp.asarray(x[:, None, None] + o[:, None] + 0 * o),
+                                     jnp.asarray(y[:, None, None] + 0 * o[:, None] + o))
+    lit = np.asarray(visible(scene.occluders, points, jnp.broadcast_to(scene.light.position, points.shape)))
+    border = lit.reshape(x.size, -1).min(axis=1) != lit.reshape(x.size, -1).max(axis=1)
+    assert border.sum() >= 20 and np.all(flagged[border]) and flagged.mean() < 2 * border.mean()
+
+
+def test_kink_mask_raises_on_bad_arguments():
+    with pytest.raises(ValueError, match="samples must be an int >= 2"):
+        shadow_kink_in_footprint(_scene(), _camera(), 1.0, 1.0, samples=1)
+    with pytest.raises(ValueError, match="give a camera or receiver_from_pixel"):
+        shadow_kink_in_footprint(_scene(), None, 1.0, 1.0)
 
 
 def test_float32_agrees_with_float64(truth):
