@@ -71,7 +71,7 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
     Args:
         capture: a loaded capture.
         free: parameter names, or None for the scene's default.
-        solver: "lm", "gn" or "lbfgsb".
+        solver: "lm" (the direct Levenberg-Marquardt), "jaxopt-lm", "gn" or "lbfgsb" (:mod:`fit.solvers`).
         select_model: also fit the point model where the size is free.
         progress: optional callable(message) for progress lines.
         noise_known, noise_known_exactly: see :func:`fit.fitter.fit_capture`.

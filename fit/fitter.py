@@ -23,13 +23,11 @@ from fit.capture_file import SATURATION_MARGIN_DN, Capture
 from fit.identify import diagnose
 from fit.regions import region_maps
 from fit.solvers import MAX_ITERATIONS, Solution, make_solver, solve
-from render.measurement import footprint_radiance
+from render.measurement import footprint_radiance, shadow_kink_in_footprint
 from render.scene import RectLight
 from shadowfit.scene_file import scene_from_dict
 
 PLACEHOLDER = {"radiance": 1.0, "intensity": 1.0, "albedo": 0.5, "size": [1.0, 1.0], "radius": 1.0}  # start values of unknown fields [SI]
-REWEIGHTINGS = 1  # solves with weights from the previous solve's prediction (one suffices: fixed smooth weights
-# give an unbiased estimating equation, whatever small error the prediction they come from has)
 CLIP_GUARD_SIGMA = 4.0  # [1]: pixels predicted within this many sigma of the white level are left out
 START_AGREEMENT_SIGMA = 1e-3  # [standard errors]: a start whose optimum is this close reached the kept one
 SIZE_CANDIDATES = (0.05, 0.1, 0.2, 0.4, 0.8)  # start sizes tried, times the light's distance to the receiver [1]
@@ -333,7 +331,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     Args:
         capture: from :func:`fit.capture_file.load_capture`.
         free: parameter names (see :mod:`fit.model`); None for :func:`default_free`.
-        solver: "lm", "gn" or "lbfgsb".
+        solver: "lm" (the direct Levenberg-Marquardt), "jaxopt-lm", "gn" or "lbfgsb" (:mod:`fit.solvers`).
         start: optional start values {name: natural value} replacing the closed-form start.
         max_iterations: solver iteration limit.
         albedo: where the receiver's albedo is unknown and not free, the
@@ -390,20 +388,10 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     trials = [solve(compiled, residual, jacobian, theta, args, solver, max_iterations)
               for theta in [theta0] + random_starts(layout, scenes[0], theta0, starts - 1, seed)]
     solution = best_start = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
-    for _ in range(REWEIGHTINGS):
-        if not np.all(np.isfinite(solution.theta)):
-            break
-        new_data = reweighted(capture, args[0], residual, solution.theta, args)
-        new_args = (new_data,) + args[1:]
-        new = solve(compiled, residual, jacobian, solution.theta, new_args, solver, max_iterations)
-        if not np.all(np.isfinite(new.theta)):  # diverged (a degenerate model): keep the last finite solve,
-            solution = dataclasses.replace(solution, converged=False)  # reported as not converged
-            break
-        args, solution = new_args, new
     found = None
-    if np.all(np.isfinite(solution.theta)):
+    if np.all(np.isfinite(solution.theta)):  # the reweighted solves, leaving out the outliers
         solution, args, found = _without_outliers(capture, solution, args, residual, jacobian, compiled, solver,
-                                                  max_iterations)
+                                                  max_iterations, layout, args[1], args[2], measured_by)
     timings["compile_and_solve"] = time.perf_counter() - clock
     clock = time.perf_counter()
     result = summarise(layout, solution, np.asarray(jacobian(jnp.asarray(solution.theta), *args), np.float64),
@@ -439,10 +427,56 @@ def _predicted(residual, theta, args) -> np.ndarray:
     return np.asarray(data.signal, np.float64) - difference
 
 
-def _without_outliers(capture, solution, args, residual, jacobian, compiled, solver, max_iterations):
-    """The outlier loop of :mod:`fit.outliers` around the solver: returns (solution, args, Outliers)."""
-    candidates = np.asarray(args[0].weight) > 0
+def kink_free(capture: Capture, scenes, measurement: model.Measurement) -> np.ndarray:
+    """(F, N) bool: values whose footprint no kink of the irradiance crosses
+    (:func:`render.measurement.shadow_kink_in_footprint`) in their pose's scene.
+
+    Where the irradiance's derivative jumps (the borders of umbra and penumbra) the footprint's
+    polynomial rule errs at first order in the footprint's size, and such values line up along the
+    shadow's borders, so they would bias the light's size; they are left out. The kinks move with
+    the light's fitted size and position: the mask is recomputed from the fitted scenes. With a
+    PSF, values within ceil(2 sigma) of a kink are left out too (the blur carries the error)."""
+    shape = capture.x_px.shape
+    if measurement.kind == "center" or not any(scene.occluders for scene in scenes):
+        return np.ones((len(capture.signal), capture.x_px.size), bool)
+    homographies = capture.homographies
+    per_pose = []
+    for p, scene in enumerate(scenes):
+        homography = None if homographies is None else jnp.asarray(homographies[p])
+        kinks = np.asarray(_kinks(scene, capture.camera, jnp.asarray(capture.x_px).ravel(),
+                                  jnp.asarray(capture.y_px).ravel(), measurement.width_px, homography)).reshape(shape)
+        if measurement.psf_sigma_px > 0.0:
+            kinks = ndimage.binary_dilation(kinks, structure=np.ones((3, 3), bool),
+                                            iterations=int(np.ceil(2.0 * measurement.psf_sigma_px)))
+        per_pose.append(~kinks.ravel())
+    return np.stack(per_pose)[capture.pose]
+
+
+@jax.jit
+def _kinks(scene, camera, x, y, width_px, homography):
+    return shadow_kink_in_footprint(scene, camera, x, y, width_px, homography)
+
+
+KINK_ROUNDS = 3  # times the kink mask is recomputed from the fitted scenes before it must be stable
+
+
+def _without_outliers(capture, solution, args, residual, jacobian, compiled, solver, max_iterations,
+                      layout=None, scenes=(), base_center=None, measurement=None):
+    """The outlier loop of :mod:`fit.outliers` around the solver: returns (solution, args, Outliers).
+
+    Every refit weights the values by the noise model at the current prediction (:func:`reweighted`
+    explains why); the loop refits at least once, so the first solve's weights from the measured
+    values never reach the result. One reweighted solve suffices: fixed smooth weights give an
+    unbiased estimating equation, whatever small error the prediction they come from has."""
+    usable = np.asarray(args[0].weight) > 0
     state = {"solution": solution, "args": args}
+
+    def fitted_scenes():
+        theta = jnp.asarray(state["solution"].theta)
+        return tuple(model.apply(theta, layout, scene, base_center) for scene in scenes)
+
+    mask = kink_free(capture, fitted_scenes(), measurement) if layout is not None else True
+    candidates = usable & mask
 
     def z_of():
         predicted = _predicted(residual, state["solution"].theta, state["args"])
@@ -456,8 +490,16 @@ def _without_outliers(capture, solution, args, residual, jacobian, compiled, sol
         new = solve(compiled, residual, jacobian, state["solution"].theta, new_args, solver, max_iterations)
         if np.all(np.isfinite(new.theta)):
             state["solution"], state["args"] = new, new_args
+        else:  # diverged (a degenerate model): keep the last finite solve, reported as not converged
+            state["solution"] = dataclasses.replace(state["solution"], converged=False)
 
     found = outliers.reject(candidates, z_of, refit)
+    for _ in range(KINK_ROUNDS if layout is not None else 0):
+        mask = kink_free(capture, fitted_scenes(), measurement)
+        if np.array_equal(usable & mask, candidates):
+            break
+        candidates = usable & mask
+        found = outliers.reject(candidates, z_of, refit)
     return state["solution"], state["args"], found
 
 
@@ -594,6 +636,8 @@ def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm", me
     base_center = jnp.asarray(model.light_center(scenes[0].light))
     theta = jnp.asarray(true_theta(layout, truth["scene"]))
     mask = np.asarray(data.weight) > 0  # fitted_mask, as observations() applied it
+    true_scenes = tuple(model.apply(theta, layout, scene, base_center) for scene in scenes)
+    mask &= kink_free(capture, true_scenes, measured_by)  # the fit leaves out the kinks where they truly are
     unit = dataclasses.replace(data, weight=jnp.asarray(mask, jnp.float64))
     expected = np.asarray(data.signal) - np.asarray(residual(theta, unit, scenes, base_center, capture.camera,
                                                              capture.sensor)).reshape(data.signal.shape)

@@ -13,7 +13,9 @@ is repeated from the current optimum; the set is recomputed each round from
 the current model (a value can come back) until it no longer changes. The
 threshold starts high (``THRESHOLD_SCHEDULE``: the first solve may be
 dragged far by gross outliers, and a low threshold on a dragged model would
-reject good values) and settles at ``OUTLIER_SIGMA``.
+reject good values, which come back in later rounds but cost solves) and
+settles at ``OUTLIER_SIGMA``. The first round always refits: its weights
+come from the prediction, not from the measured values.
 
 A pixel left out in ``HOT_PIXEL_FRAMES`` or more frames is a hot pixel by
 the model: it is left out of every frame, since its excess in the frames
@@ -31,7 +33,7 @@ import dataclasses
 import numpy as np
 
 OUTLIER_SIGMA = 5.0  # [sigma at the predicted signal]: values beyond this are left out
-THRESHOLD_SCHEDULE = (100.0, 20.0)  # [sigma]: the first rounds' thresholds, before OUTLIER_SIGMA
+THRESHOLD_SCHEDULE = (20.0,)  # [sigma]: the first round's threshold, before OUTLIER_SIGMA
 MAX_ROUNDS = 8  # rounds at OUTLIER_SIGMA before the set is declared unstable (reported)
 HOT_PIXEL_FRAMES = 2  # a pixel left out in this many frames is left out of every frame
 MAX_OUTLIER_FRACTION = 0.5  # [1]: beyond this share of the values the data are not the model's: an error
@@ -107,7 +109,8 @@ def reject(candidates: np.ndarray, z_of, refit) -> Outliers:
         z_of: callable() -> (F, N) whitened residuals of every value at the
             current optimum, with sigma at the predicted signal.
         refit: callable(mask) that re-solves with the values in ``mask``
-            (F, N) left out, updating the current optimum.
+            (F, N) left out and the weights at the current prediction,
+            updating the current optimum.
 
     Raises:
         OutlierError: more than ``MAX_OUTLIER_FRACTION`` of the candidates
@@ -118,7 +121,7 @@ def reject(candidates: np.ndarray, z_of, refit) -> Outliers:
     hot = np.zeros(candidates.shape[1], bool)
     rounds, stable = 0, False
     schedule = list(THRESHOLD_SCHEDULE) + [OUTLIER_SIGMA] * MAX_ROUNDS
-    for threshold in schedule:
+    for index, threshold in enumerate(schedule):
         new_mask, new_hot = outlier_set(z_of(), candidates, threshold)
         count = int(np.count_nonzero(new_mask))
         if count > MAX_OUTLIER_FRACTION * total:
@@ -126,7 +129,7 @@ def reject(candidates: np.ndarray, z_of, refit) -> Outliers:
                 f"{count} of {total} values lie beyond {threshold:g} sigma of the best fit (more than "
                 f"{MAX_OUTLIER_FRACTION:.0%}): the model does not describe these frames; check capture.json "
                 "(geometry, exposure times, sensor levels and gain) and the frames")
-        if np.array_equal(new_mask, mask):
+        if index > 0 and np.array_equal(new_mask, mask):  # the first round always refits (it reweights)
             if threshold == OUTLIER_SIGMA:
                 stable = True
                 break

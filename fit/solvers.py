@@ -25,7 +25,8 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message="jaxopt is no longer maintained", category=DeprecationWarning)
     import jaxopt
 
-SOLVERS = ("lm", "gn", "lbfgsb")
+SOLVERS = ("lm", "jaxopt-lm", "gn", "lbfgsb")
+DAMPING_UP, DAMPING_DOWN = 4.0, 1.0 / 3.0  # [1]: the direct LM's damping factors after a rejected / accepted step
 GRADIENT_TOLERANCE = 1e-6  # [sigma]: |J^T r| at which the solvers stop, whitened units
 INITIAL_DAMPING = 1e-3  # [1]: LM's initial damping, times the largest diagonal entry of J^T J (Madsen-Nielsen tau)
 NONFINITE_PENALTY = 1e6  # [sigma]: a residual that is not finite (a step out of the physical range) counts as this
@@ -80,8 +81,13 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
     Args:
         residual_fun: r(theta, *data), whitened residuals (M,); pass it jitted (the eager solvers
             call it as it is, and its Jacobian is taken of it, so both compile once).
-        solver: "lm" (Levenberg-Marquardt), "gn" (Gauss-Newton) or "lbfgsb" (L-BFGS-B on 0.5 |r|^2,
-            unbounded: the parameters are already unconstrained).
+        solver: "lm" (Levenberg-Marquardt on the normal equations, written here: the default),
+            "jaxopt-lm" (jaxopt's Levenberg-Marquardt), "gn" (jaxopt's Gauss-Newton) or "lbfgsb"
+            (jaxopt's L-BFGS-B on 0.5 |r|^2, unbounded: the parameters are already unconstrained).
+            The direct LM is the default because jaxopt's eager loop costs about 0.3 s of dispatch
+            per iteration on top of the compiled residual and Jacobian (measured on a 48 x 32 px,
+            4-frame fit: 10 ms per residual, 70 ms per Jacobian, 1.5 s per jaxopt solve of 5
+            iterations), more than the model itself for captures of up to about 10^5 values.
         max_iterations: iteration limit.
         tol: stopping tolerance on the gradient norm [sigma].
         jacobian_fun: J(theta, *data), the materialized Jacobian (M, P), for
@@ -103,6 +109,10 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
         return jnp.where(jnp.isfinite(jacobian), jacobian, 0.0)
 
     if solver == "lm":
+        def direct(theta0, *data):
+            return _direct_levenberg_marquardt(guarded, guarded_jacobian, theta0, data, max_iterations, tol)
+        return direct
+    if solver == "jaxopt-lm":
         algorithm = _LevenbergMarquardt(residual_fun=guarded, maxiter=max_iterations, tol=tol,
                                         damping_parameter=INITIAL_DAMPING,
                                         stop_criterion="madsen-nielsen", xtol=STEP_TOLERANCE, gtol=tol,
@@ -162,6 +172,53 @@ class _DenseGaussNewton(jaxopt.GaussNewton):
     def _jtj_op(self, params, vec, *args, **kwargs):
         jacobian = self._jacobian(params, *args)
         return jacobian.T @ (jacobian @ vec)
+
+
+def _direct_levenberg_marquardt(residual_fun, jacobian_fun, theta0, data, max_iterations: int, tol: float):
+    """Levenberg-Marquardt on the normal equations (J^T J + mu diag(J^T J)) step = -J^T r, in NumPy
+    around the compiled residual and Jacobian (Marquardt's scaling; Nielsen-style damping updates).
+
+    Stops when |J^T r| < tol [sigma], when a step changes theta by less than STEP_TOLERANCE
+    relatively, or after ``max_iterations`` Jacobians. Returns (theta, iterations, gradient norm)
+    like a jaxopt run; :func:`solve` then polishes and judges convergence.
+    """
+    theta = np.asarray(theta0, np.float64)
+    residuals = np.asarray(residual_fun(jnp.asarray(theta), *data), np.float64)
+    cost = float(residuals @ residuals)
+    mu, iterations, gradient_norm = None, 0, float("inf")
+    while iterations < max_iterations:
+        jacobian = np.asarray(jacobian_fun(jnp.asarray(theta), *data), np.float64)
+        iterations += 1
+        normal = jacobian.T @ jacobian
+        gradient = jacobian.T @ residuals
+        gradient_norm = float(np.linalg.norm(gradient))
+        if gradient_norm < tol:
+            break
+        diagonal = np.maximum(np.diag(normal), np.finfo(float).tiny)
+        if mu is None:
+            mu = INITIAL_DAMPING * float(np.max(diagonal)) / float(np.mean(diagonal))
+        converged_step = False
+        while True:
+            try:
+                step = np.linalg.solve(normal + mu * np.diag(diagonal), -gradient)
+            except np.linalg.LinAlgError:
+                mu *= DAMPING_UP
+                continue
+            trial = theta + step
+            trial_residuals = np.asarray(residual_fun(jnp.asarray(trial), *data), np.float64)
+            trial_cost = float(trial_residuals @ trial_residuals)
+            if np.isfinite(trial_cost) and trial_cost <= cost:
+                converged_step = bool(np.all(np.abs(step) <= STEP_TOLERANCE * (np.abs(theta) + STEP_TOLERANCE)))
+                theta, residuals, cost = trial, trial_residuals, trial_cost
+                mu = max(mu * DAMPING_DOWN, 1e-12)
+                break
+            mu *= DAMPING_UP
+            if mu > 1e12:  # no step lowers chi^2: at the optimum to rounding
+                converged_step = True
+                break
+        if converged_step:
+            break
+    return theta, iterations, gradient_norm
 
 
 def _finite_or_penalty(residuals):

@@ -158,8 +158,10 @@ def _add_fit(commands) -> None:
                             "the report shows go beside it, with the suffix .npz (docs/report.md)")
     fit_parser.add_argument("--free", metavar="NAMES",
                             help="comma-separated free parameters (default: radiance,size,albedo for a rect light)")
-    fit_parser.add_argument("--solver", choices=("lm", "gn", "lbfgsb"), default="lm",
-                            help="Levenberg-Marquardt (default), Gauss-Newton or L-BFGS-B (jaxopt)")
+    fit_parser.add_argument("--solver", choices=("lm", "jaxopt-lm", "gn", "lbfgsb"), default="lm",
+                            help="lm: Levenberg-Marquardt on the normal equations around the compiled model "
+                            "(default; jaxopt's eager loop adds about 0.3 s per iteration); jaxopt-lm, gn, lbfgsb: "
+                            "jaxopt's Levenberg-Marquardt, Gauss-Newton and L-BFGS-B")
     fit_parser.add_argument("--truth", metavar="truth.json", help="also report the truth and pulls (estimate - true) / sigma")
     fit_parser.add_argument("--no-model-selection", action="store_true",
                             help="fit only the given model (no point-model comparison)")
