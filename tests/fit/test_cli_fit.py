@@ -57,8 +57,13 @@ def test_fit_writes_result_json(capture_dir, tmp_path, capsys):
                                                  "position[1]", "position[2]"]
     assert set(document["timings_s"]) == {"start", "compile_and_solve", "covariance"}
     assert document["identifiability"] == [] and document["model"] == "area"
+    measurement = document["data"].pop("measurement")
     assert document["data"] == {"frames": 4, "values": 4 * NX * NY, "used": document["dof"] + 7, "binning": 1,
-                                "pixel_mapping": "camera", "dtype": "float64"}
+                                "pixel_mapping": "camera", "dtype": "float64", "image_shape": [NY, NX]}
+    assert measurement["kind"] == "footprint" and measurement["footprint_px"] == 1.0
+    assert measurement["psf_sigma_px"] == 0.0 and measurement["gauss_legendre_order"] == 2
+    assert document["model_mismatch"] is None and document["outliers"]["threshold_sigma"] == 5.0
+    assert document["outliers"]["count"] == len(document["outliers"]["positions"])
     assert document["multi_start"]["count"] == 3 and document["multi_start"]["reached_optimum"] == 3
     assert document["provenance"]["command_line"][1:3] == ["fit", str(capture_dir)]
     assert document["provenance"]["versions"]["jax"] and document["provenance"]["seed"] == 0
@@ -199,3 +204,27 @@ def test_bad_dark_frames_optics_and_prnu_are_refused(capture_dir, tmp_path, caps
     edit(document)
     (bad / "capture.json").write_text(json.dumps(document))
     assert _refused(capsys, tmp_path, bad) == f"shadowfit: error: {message}"
+
+
+def test_frames_the_model_cannot_explain_are_refused_in_one_line(capture_dir, tmp_path, capsys):
+    """Every pixel of every frame shuffled (NPZ frames): most values are outliers of any fit."""
+    broken = tmp_path / "shuffled"
+    shutil.copytree(capture_dir, broken)
+    document = json.loads((broken / "capture.json").read_text())
+    from fit import load_capture
+
+    capture = load_capture(capture_dir)
+    rng = np.random.default_rng(1)
+    black = float(document["sensor"]["black_level_dn"])
+    for k, record in enumerate(document["frames"]):
+        raw = (capture.signal[k] + black).ravel()[rng.permutation(NX * NY)].reshape(NY, NX)
+        np.savez(broken / f"shuffled_{k}.npz", raw=raw.astype(np.uint16))
+        record["file"] = f"shuffled_{k}.npz"
+    (broken / "capture.json").write_text(json.dumps(document))
+    result = tmp_path / "RESULT.json"
+    status, out, err = run(capsys, "fit", broken, "-o", result, "--free", "radiance,size,albedo",
+                           "--no-model-selection")
+    assert status == 2
+    lines = [line for line in err.splitlines() if line.startswith("shadowfit: error:")]
+    assert len(lines) == 1 and "the model does not describe these frames" in lines[0], err
+    assert not result.exists() and not result.with_suffix(".npz").exists()
