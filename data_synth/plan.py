@@ -138,8 +138,8 @@ class RenderingPlan:
     """How each pixel's radiance is computed (numerics only; the physics is in the sensor section).
 
     Attributes:
-        path: "center" (the radiance at the pixel centre, as the fitter's
-            measurement model samples it), "supersampled" (the average over
+        path: "center" (the radiance at the pixel centre, the fitter's model
+            before footprints), "supersampled" (the default: the average over
             the pixel square, see :mod:`data_synth.realistic`) or
             "monte_carlo" (as "supersampled", with the irradiance of every
             footprint point from :func:`render.montecarlo.irradiance_mc`).
@@ -151,7 +151,7 @@ class RenderingPlan:
         monte_carlo_samples: light samples N [1] per footprint point.
     """
 
-    path: str = "center"
+    path: str = "supersampled"
     smooth_samples: int = 4
     edge_samples: int = 32
     monte_carlo_method: str = "sobol"
