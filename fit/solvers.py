@@ -175,8 +175,9 @@ class _DenseGaussNewton(jaxopt.GaussNewton):
 
 
 def _direct_levenberg_marquardt(residual_fun, jacobian_fun, theta0, data, max_iterations: int, tol: float):
-    """Levenberg-Marquardt on the normal equations (J^T J + mu diag(J^T J)) step = -J^T r, in NumPy
-    around the compiled residual and Jacobian (Marquardt's scaling; Nielsen-style damping updates).
+    """Levenberg-Marquardt on the normal equations (J^T J + mu I) step = -J^T r, in NumPy around the
+    compiled residual and Jacobian (Levenberg's damping, as jaxopt's; mu / 3 after an accepted
+    step, mu x 4 after a rejected one).
 
     Stops when |J^T r| < tol [sigma], when a step changes theta by less than STEP_TOLERANCE
     relatively, or after ``max_iterations`` Jacobians. Returns (theta, iterations, gradient norm)
@@ -194,13 +195,12 @@ def _direct_levenberg_marquardt(residual_fun, jacobian_fun, theta0, data, max_it
         gradient_norm = float(np.linalg.norm(gradient))
         if gradient_norm < tol:
             break
-        diagonal = np.maximum(np.diag(normal), np.finfo(float).tiny)
-        if mu is None:
-            mu = INITIAL_DAMPING * float(np.max(diagonal)) / float(np.mean(diagonal))
+        if mu is None:  # Levenberg's damping mu I, mu starting at tau max diag(J^T J) (Madsen-Nielsen)
+            mu = INITIAL_DAMPING * float(np.max(np.diag(normal)))
         converged_step = False
         while True:
             try:
-                step = np.linalg.solve(normal + mu * np.diag(diagonal), -gradient)
+                step = np.linalg.solve(normal + mu * np.eye(len(theta)), -gradient)
             except np.linalg.LinAlgError:
                 mu *= DAMPING_UP
                 continue
@@ -210,10 +210,10 @@ def _direct_levenberg_marquardt(residual_fun, jacobian_fun, theta0, data, max_it
             if np.isfinite(trial_cost) and trial_cost <= cost:
                 converged_step = bool(np.all(np.abs(step) <= STEP_TOLERANCE * (np.abs(theta) + STEP_TOLERANCE)))
                 theta, residuals, cost = trial, trial_residuals, trial_cost
-                mu = max(mu * DAMPING_DOWN, 1e-12)
+                mu = max(mu * DAMPING_DOWN, 1e-15 * float(np.max(np.diag(normal))))
                 break
             mu *= DAMPING_UP
-            if mu > 1e12:  # no step lowers chi^2: at the optimum to rounding
+            if mu > 1e12 * float(np.max(np.diag(normal))):  # no step lowers chi^2: at the optimum to rounding
                 converged_step = True
                 break
         if converged_step:
@@ -260,7 +260,8 @@ def solve(compiled: Callable, residual_fun: Callable, jacobian_fun: Callable, th
         polished_residuals, polished_jacobian = _evaluate(residual_fun, jacobian_fun, polished, data)
         polishes += 1
         # Within 1e-3 standard errors the chi^2 comparison is rounding; the Gauss-Newton step is then exact.
-        small = np.all(np.abs(step) <= 1e-3 * np.sqrt(np.diag(np.linalg.pinv(jacobian.T @ jacobian))))
+        # (the diagonal of a near-singular pinv can round below 0 far from the optimum: clipped)
+        small = np.all(np.abs(step) <= 1e-3 * np.sqrt(np.maximum(np.diag(np.linalg.pinv(jacobian.T @ jacobian)), 0.0)))
         if not (_finite(polished, polished_residuals, polished_jacobian)
                 and (small or polished_residuals @ polished_residuals <= residuals @ residuals)):
             break

@@ -459,6 +459,9 @@ def _fit(args) -> int:
     say(f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values"
         f"{f' ({args.binning} x {args.binning} px each)' if args.binning > 1 else ''}, "
         f"{int(capture.usable.sum())} usable ({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot)")
+    if args.measurement == "center" and capture.psf_sigma_px > 0.0:
+        raise _CliError(f"--measurement center has no PSF, but capture.json gives optics.psf_sigma_px = "
+                        f"{capture.psf_sigma_px:g} px; use the footprint model (the default)")
     options = {"starts": args.starts, "seed": args.seed, "dtype": jnp.float32 if args.float32 else jnp.float64,
                "measurement": args.measurement}
     try:

@@ -295,7 +295,8 @@ def test_default_plans_are_realistic_and_the_centre_path_stays_available():
         assert plan.dark_current_hot_pixel_fraction > 0 and plan.hot_pixel_fraction > 0
     plan = plan_from_dict(small_plan(rendering={"path": "center"}))
     assert plan.rendering.path == "center"
-    assert plan_from_dict({k: v for k, v in small_plan().items() if k != "rendering"}).rendering.path == "center"
+    # A plan without rendering is realistic too (since 2026-12-17; it used the centre path before).
+    assert plan_from_dict({k: v for k, v in small_plan().items() if k != "rendering"}).rendering.path == "supersampled"
 
 
 def test_same_seed_gives_byte_identical_files(dark_capture):

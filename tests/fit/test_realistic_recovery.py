@@ -136,16 +136,26 @@ def test_the_centre_sampled_model_is_biased_on_the_same_captures(supersampled):
     assert worst > 3.0, {name: values.mean(axis=0) for name, values in pulls.items()}
 
 
+@pytest.fixture(scope="module")
+def with_psf(tmp_path_factory):
+    root = tmp_path_factory.mktemp("psf")
+    return root, _fits(root, _plan(psf_sigma_px=0.8))
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=OPEN)
-def test_footprint_fit_with_a_known_psf_recovers_the_truth(tmp_path_factory):
-    root = tmp_path_factory.mktemp("psf")
-    captures, results = _fits(root, _plan(psf_sigma_px=0.8))
+def test_footprint_fit_with_a_known_psf_recovers_the_truth(with_psf):
+    root, (captures, results) = with_psf
     assert captures[0].psf_sigma_px == pytest.approx(0.8)
     _check_recovery(captures, results, root / "seed0")
-    # Fitted without the PSF the model lacks a structure the frames have: the mismatch verdict.
+
+
+@pytest.mark.slow
+def test_a_psf_capture_fitted_without_its_psf_gets_the_mismatch_verdict(with_psf):
+    _, (captures, results) = with_psf
+    assert all(r.model_mismatch is None for r in results[:5])
     wrong = fit_capture(dataclasses.replace(captures[0], psf_sigma_px=0.0), FREE)
-    assert wrong.model_mismatch is not None
+    assert wrong.model_mismatch is not None and wrong.reduced_chi2 > wrong.model_mismatch["limit"]
 
 
 @pytest.mark.slow

@@ -73,9 +73,14 @@ def test_hot_pixels_and_clipping_bias_nothing_beyond_one_sigma(reference, tmp_pa
     for name in TRUE:
         shift = np.abs(unclipped.values[name] - reference_fit.values[name]) / reference_fit.standard_errors[name]
         assert np.all(shift < 0.2), (name, shift)
-    # Without the hot-pixel mask the hot pixels stand out in chi^2: the mask is what keeps them out.
+    # Without the loader's hot-pixel mask the fit's outlier loop finds them (fixed offsets of 10 % to 50 %
+    # of the range stand out by hundreds of sigma) and leaves them out of every frame.
     hot_kept = fit_capture(unmasked_hot, FREE)
-    assert hot_kept.chi2 - masked.chi2 > 10 * np.sqrt(2 * masked.dof), (hot_kept.chi2, masked.chi2)
+    found = hot_kept.outliers.hot_pixels.reshape(capture.hot.shape)
+    assert found[capture.hot].mean() >= 0.9, (int(found[capture.hot].sum()), int(capture.hot.sum()))
+    for name in TRUE:
+        shift = np.abs(hot_kept.values[name] - masked.values[name]) / masked.standard_errors[name]
+        assert np.all(shift < 0.2), (name, shift)
 
 
 def test_without_a_reference_patch_in_view_the_product_is_fitted(tmp_path):
