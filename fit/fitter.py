@@ -172,23 +172,25 @@ def _validity(scene, camera, x, y, width_px, order, homography):
     return footprint_radiance(scene, camera, x, y, width_px, order, homography)[1]
 
 
-def fitted_mask(capture: Capture, scenes, measurement: model.Measurement | None = None) -> np.ndarray:
+def fitted_mask(capture: Capture, scenes, measurement: model.Measurement | None = None,
+                valid: np.ndarray | None = None) -> np.ndarray:
     """(F, ny, nx) bool: the values a fit uses: neither clipped nor hot, (binned) no edge inside
     the block (:func:`fit.binning.straddling_blocks`), and a footprint the model treats exactly
-    (:func:`footprint_valid`)."""
+    (``valid``, (P, ny, nx): :func:`footprint_valid`, computed here when not given)."""
     measurement = measurement_of(capture) if measurement is None else measurement
-    mask = capture.usable & ~straddling_blocks(capture, scenes)[capture.pose]
-    return mask & footprint_valid(capture, scenes, measurement)[capture.pose]
+    valid = footprint_valid(capture, scenes, measurement) if valid is None else valid
+    return capture.usable & ~straddling_blocks(capture, scenes)[capture.pose] & valid[capture.pose]
 
 
-def observations(capture: Capture, scenes, measurement: model.Measurement | None = None) -> model.Observations:
+def observations(capture: Capture, scenes, measurement: model.Measurement | None = None,
+                 valid: np.ndarray | None = None) -> model.Observations:
     """Every value (pixel or binned block) of every frame as fit data; those outside
     :func:`fitted_mask` get weight 0. The weights are the measured values' sigma, for the first
-    solve only (see :func:`reweighted`)."""
+    solve only (see :func:`guarded_weights`)."""
     measurement = measurement_of(capture) if measurement is None else measurement
     count = capture.x_px.size
     signal = capture.signal.reshape(len(capture.signal), count)
-    weight = fitted_mask(capture, scenes, measurement).reshape(signal.shape) / model.noise_sigma(
+    weight = fitted_mask(capture, scenes, measurement, valid).reshape(signal.shape) / model.noise_sigma(
         signal, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
     st = capture.receiver_st()
     empty = jnp.zeros(0)
@@ -292,9 +294,9 @@ def _aspect(light) -> np.ndarray:
     return size / np.sqrt(size[0] * size[1])
 
 
-def reweighted(capture: Capture, data, residual, theta, args):
-    """Observations weighted by the noise model at the predicted signal, without values predicted
-    within CLIP_GUARD_SIGMA of the white level.
+def guarded_weights(capture: Capture, predicted, used) -> np.ndarray:
+    """1 / sigma at the predicted signal where ``used`` and the prediction (of a block's brightest
+    pixel, when binned) is more than CLIP_GUARD_SIGMA below the white level; 0 elsewhere.
 
     Weights from the measured values (the first solve's) bias the fit: a
     value that fluctuated low gets a larger weight, which pulls the emission
@@ -304,16 +306,6 @@ def reweighted(capture: Capture, data, residual, theta, args):
     clipped when the noise pushes it up and kept when it pushes it down, so
     the kept ones are biased low (censoring): those are left out.
     """
-    weight = np.asarray(data.weight)
-    used = weight > 0
-    predicted = np.asarray(data.signal) - np.asarray(residual(jnp.asarray(theta), *args)).reshape(weight.shape) / np.where(
-        used, weight, 1.0)
-    return dataclasses.replace(data, weight=jnp.asarray(guarded_weights(capture, predicted, used)))
-
-
-def guarded_weights(capture: Capture, predicted, used) -> np.ndarray:
-    """1 / sigma at the predicted signal where ``used`` and the prediction (of a block's brightest
-    pixel, when binned) is more than CLIP_GUARD_SIGMA below the white level; 0 elsewhere."""
     sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
     peak = predicted * capture.peak_share.ravel()  # the brightest pixel of a binned block
     headroom = float(capture.sensor.white_level) - float(capture.sensor.black_level) - SATURATION_MARGIN_DN
@@ -377,7 +369,8 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     measured_by = measurement_of(capture, measurement)
     residual, jacobian, compiled = _functions(layout, frame_pose, capture.pixel_mapping, solver, max_iterations,
                                               measured_by)
-    data = observations(capture, scenes, measured_by)
+    valid = footprint_valid(capture, scenes, measured_by)
+    data = observations(capture, scenes, measured_by, valid)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
     args = cast_floats((data, scenes, base_center, capture.camera, capture.sensor), dtype)
     theta0 = initial_theta(layout, scenes, residual, args)
@@ -403,7 +396,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
                                "gauss_legendre_order": measured_by.order if measured_by.kind == "footprint" else None,
                                "psf_sigma_px": measured_by.psf_sigma_px * capture.binning,
                                "values_left_out_as_inexact": int(np.count_nonzero(
-                                   capture.usable & ~footprint_valid(capture, scenes, measured_by)[capture.pose]))}}
+                                   capture.usable & ~valid[capture.pose]))}}
     result = dataclasses.replace(result, observations=args[0], starts=start_agreement(trials, best_start, result),
                                  data=summary, outliers=found)
     mismatched = result.reduced_chi2 > goodness.mismatch_limit(result.dof) and np.isfinite(result.chi2)
@@ -464,7 +457,7 @@ def _without_outliers(capture, solution, args, residual, jacobian, compiled, sol
                       layout=None, scenes=(), base_center=None, measurement=None):
     """The outlier loop of :mod:`fit.outliers` around the solver: returns (solution, args, Outliers).
 
-    Every refit weights the values by the noise model at the current prediction (:func:`reweighted`
+    Every refit weights the values by the noise model at the current prediction (:func:`guarded_weights`
     explains why); the loop refits at least once, so the first solve's weights from the measured
     values never reach the result. One reweighted solve suffices: fixed smooth weights give an
     unbiased estimating equation, whatever small error the prediction they come from has."""

@@ -127,6 +127,18 @@ def _float_dtype(*arrays):
     return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
 
 
+def _footprint_centres(caller: str, scene: Scene, camera, x, y, receiver_from_pixel):
+    """(dtype, x, y) of footprint centres: the float dtype of the scene, camera (or homography) and
+    coordinates, and x, y broadcast together in it. ValueError without a camera or homography."""
+    if camera is None and receiver_from_pixel is None:
+        raise ValueError(f"{caller}: give a camera or receiver_from_pixel, got neither")
+    inputs = [scene.receiver.origin, x, y]
+    inputs += [camera.position] if receiver_from_pixel is None else [receiver_from_pixel]
+    dtype = _float_dtype(*inputs)
+    x, y = jnp.broadcast_arrays(jnp.asarray(x, dtype), jnp.asarray(y, dtype))
+    return dtype, x, y
+
+
 def _coverage_tolerance(vertices_px, center, half_width, square_area):
     """Rounding tolerance [px^2], (N,), of a clipped area for vertices (V, 2) against squares (N,)."""
     eps = float(np.finfo(square_area.dtype).eps)
@@ -246,13 +258,8 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     """
     if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or order < 1:
         raise ValueError(f"footprint_radiance: order must be an int >= 1, got {order!r}")
-    if camera is None and receiver_from_pixel is None:
-        raise ValueError("footprint_radiance: give a camera or receiver_from_pixel, got neither")
     receiver = scene.receiver
-    inputs = [receiver.origin, x, y]
-    inputs += [camera.position] if receiver_from_pixel is None else [receiver_from_pixel]
-    dtype = _float_dtype(*inputs)
-    x, y = jnp.broadcast_arrays(jnp.asarray(x, dtype), jnp.asarray(y, dtype))
+    dtype, x, y = _footprint_centres("footprint_radiance", scene, camera, x, y, receiver_from_pixel)
     shape = x.shape
     width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
     x, y = x.reshape(-1), y.reshape(-1)
@@ -515,13 +522,8 @@ def shadow_kink_in_footprint(scene: Scene, camera: PinholeCamera | None, x, y, w
     """
     if not isinstance(samples, (int, np.integer)) or isinstance(samples, bool) or samples < 2:
         raise ValueError(f"shadow_kink_in_footprint: samples must be an int >= 2, got {samples!r}")
-    if camera is None and receiver_from_pixel is None:
-        raise ValueError("shadow_kink_in_footprint: give a camera or receiver_from_pixel, got neither")
     receiver = scene.receiver
-    inputs = [receiver.origin, x, y]
-    inputs += [camera.position] if receiver_from_pixel is None else [receiver_from_pixel]
-    dtype = _float_dtype(*inputs)
-    x, y = jnp.broadcast_arrays(jnp.asarray(x, dtype), jnp.asarray(y, dtype))
+    dtype, x, y = _footprint_centres("shadow_kink_in_footprint", scene, camera, x, y, receiver_from_pixel)
     shape = x.shape
     occluders = tuple(scene.occluders)
     if not occluders:
