@@ -8,7 +8,7 @@ Public surface:
 
 Example::
 
-    from shadowfit.scene_file import load_scene
+    from formats.scene_file import load_scene
     import data_synth
 
     scene, _ = load_scene("scene.json")

@@ -37,9 +37,9 @@ from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiv
 from render.measurement import pixel_radiance, radial_flat_field, relative_illumination
 from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, receiver_points, rect_vertices
 from render.sensor import Sensor, mean_electrons, simulate_raw
-from shadowfit import _fields as fields
-from shadowfit.output import replace_directory
-from shadowfit.scene_file import scene_to_dict
+from formats import fields
+from formats.directories import replace_directory
+from formats.scene_file import scene_to_dict
 
 FORMAT_VERSION = 1
 CAPTURE_FILE = "capture.json"

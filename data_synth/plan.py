@@ -18,8 +18,8 @@ import numpy as np
 
 from render.bayer import CFA_PATTERNS
 from render.sensor import max_dn
-from shadowfit import _fields as fields
-from shadowfit._fields import SceneError
+from formats import fields
+from formats.fields import SceneError
 
 FORMAT_VERSION = 1
 DEFAULT_PLAN_PATH = Path(__file__).resolve().parent / "data" / "default_plan.json"  # package data

@@ -22,7 +22,7 @@ jax.config.update("jax_enable_x64", True)  # a script's choice: fit in float64
 import data_synth  # noqa: E402
 import fit  # noqa: E402
 import fit.model  # noqa: E402
-from shadowfit.scene_file import scene_from_dict  # noqa: E402
+from formats.scene_file import scene_from_dict  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 FREE = ("radiance", "size", "albedo", "position")

@@ -6,7 +6,7 @@ static. Lengths are in metres, radiance ``L`` in W/(m^2 sr), intensity ``I``
 in W/sr, albedo ``rho`` is dimensionless.
 
 Scenes are validated where they are built from user input
-(:mod:`shadowfit.scene_file`), not here: JAX re-creates these objects with
+(:mod:`formats.scene_file`), not here: JAX re-creates these objects with
 tracers inside transformations, so construction must stay check-free.
 Edit a scene with :func:`dataclasses.replace`.
 """

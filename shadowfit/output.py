@@ -12,12 +12,12 @@ import contextlib
 import json
 import os
 import secrets
-import shutil
-import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
+
+from formats.directories import replace_directory  # noqa: F401  (re-exported: the demo writes directories too)
 
 
 class _Stage:
@@ -86,19 +86,6 @@ def staged_outputs() -> Iterator[_Stage]:
         stage.commit()
     finally:
         stage.discard()
-
-
-def replace_directory(staging, target) -> None:
-    """Move the complete directory ``staging`` onto ``target`` (a sibling). An existing ``target`` is
-    moved aside first and removed only once the new one is in place."""
-    staging, target = Path(staging), Path(target)
-    if not target.exists():
-        os.rename(staging, target)
-        return
-    retired = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-    os.rename(target, retired / target.name)
-    os.rename(staging, target)
-    shutil.rmtree(retired, ignore_errors=True)
 
 
 def write_npz(path, arrays: Mapping[str, np.ndarray]) -> None:

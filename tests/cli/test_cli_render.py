@@ -14,7 +14,7 @@ import pytest
 import render
 import shadowfit.cli
 from shadowfit.cli import main
-from shadowfit.scene_file import load_scene
+from formats.scene_file import load_scene
 
 REPO = Path(__file__).resolve().parents[2]
 INTENSITY = 12.5  # W/sr

@@ -30,7 +30,7 @@ from data_synth.capture import CAPTURE_FILE, TRUTH_FILE, prepare, render_frames,
 from data_synth.plan import PlanError, plan_from_dict
 from render.bayer import cfa_channels
 from render.camera import pixel_to_receiver
-from shadowfit.scene_file import scene_from_dict
+from formats.scene_file import scene_from_dict
 
 NX, NY = 64, 48  # px
 PITCH = 4.8e-6  # m
@@ -392,7 +392,7 @@ def test_unknown_fields_must_fit_the_light():
 def test_embedded_default_plan_photographs_the_default_scene():
     """What `shadowfit synth --default` runs: the checks pass and the frames are as documented."""
     from data_synth.plan import DEFAULT_CAPTURE_SCENE_PATH, load_default_plan
-    from shadowfit.scene_file import load_scene
+    from formats.scene_file import load_scene
 
     scene, _ = load_scene(DEFAULT_CAPTURE_SCENE_PATH)
     plan, _ = load_default_plan()

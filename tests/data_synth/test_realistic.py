@@ -29,7 +29,7 @@ from data_synth.series import light_center
 from render.camera import pixel_to_receiver, project
 from render.irradiance import irradiance
 from render.scene import albedo_at
-from shadowfit.scene_file import load_scene, scene_from_dict
+from formats.scene_file import load_scene, scene_from_dict
 
 DEMO_PLAN = "data_synth/data/demo_plan.json"
 SUPERSAMPLED = RenderingPlan(path="supersampled", smooth_samples=4, edge_samples=32)

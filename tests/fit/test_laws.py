@@ -30,7 +30,7 @@ from fit.capture_file import load_capture, receiver_coordinates
 from fit.fitter import scenes_from_capture
 from render.scene import DiskLight, Scene, default_receiver
 from shadowfit.cli import main
-from shadowfit.scene_file import scene_from_dict
+from formats.scene_file import scene_from_dict
 from tests.fit import synthetic
 
 jax.config.update("jax_enable_x64", True)
