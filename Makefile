@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo test test-fast bench clean chromium
+.PHONY: demo test test-fast validate bench clean chromium
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,11 +37,16 @@ demo: $(STAMP)
 ## compilation, one thread each); a file stays in one process so that its
 ## tests share their compiled functions
 test: $(STAMP) chromium
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not validation"
 
 ## test-fast: the suite without tests marked slow
 test-fast: $(STAMP) chromium
-	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow and not validation"
+
+## validate: the statistical validation (fits over 60 noise seeds per realistic capture, about
+## 15 minutes on 2 cores; tests/fit/test_realistic_ensembles.py); CI runs it after the suite
+validate: $(STAMP)
+	$(PY) -m pytest -q -rP -n 2 --dist loadgroup -m validation tests/fit/test_realistic_ensembles.py
 
 ## bench: benchmarks (tables + JSON/PNG in bench/results/): analytic throughput, speed against
 ## error, fit speed (installs the bench extra, optimistix, for the comparison)

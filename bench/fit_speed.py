@@ -42,7 +42,8 @@ import scipy.optimize  # noqa: E402
 import data_synth  # noqa: E402
 import fit  # noqa: E402
 from fit import fitter, model  # noqa: E402
-from shadowfit.scene_file import scene_from_dict  # noqa: E402
+from fit.evaluate import WholeProgram  # noqa: E402
+from formats.scene_file import scene_from_dict  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PITCH = 4.8e-6  # m
@@ -107,7 +108,7 @@ def main(argv=None):
                                                   fitter.MAX_ITERATIONS)
         data = warm.observations  # the final weights of shadowfit's fit: every solver sees the same problem
         arguments = (data, scenes, jnp.asarray(model.light_center(scenes[0].light)), capture.camera, capture.sensor)
-        theta0 = fitter.initial_theta(layout, scenes, residual, arguments)
+        theta0 = fitter.initial_theta(layout, scenes, WholeProgram(residual, jacobian, arguments))
         r = lambda t: np.asarray(residual(jnp.asarray(t), *arguments))  # noqa: E731
         j = lambda t: np.asarray(jacobian(jnp.asarray(t), *arguments))  # noqa: E731
         rows = [("shadowfit fit_capture (start scan + 2 LM solves)", warm_s, warm.theta, warm.solution.iterations),

@@ -21,6 +21,8 @@ import numpy as np
 
 from fit.capture_file import Capture
 from fit.fitter import FitResult, default_free, fit_capture, scenes_from_capture
+from fit.model import layout_for
+from fit.outliers import OutlierError
 
 FIXED_ALBEDO = 0.5  # [1]: where albedo and radiance are degenerate, the albedo is fixed here
 SIZE_RESOLVED_LIMIT = 0.3  # [1]: relative standard error of the size beyond which it counts as unresolved
@@ -73,12 +75,12 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
         free: parameter names, or None for the scene's default.
         solver: "lm" (the direct Levenberg-Marquardt), "jaxopt-lm", "gn" or "lbfgsb" (:mod:`fit.solvers`).
         select_model: also fit the point model where the size is free.
-        progress: optional callable(message) for progress lines.
+        progress: optional callable(message) for progress lines (also each solver iteration's).
         noise_known, noise_known_exactly: see :func:`fit.fitter.fit_capture`.
         fit_options: passed to every :func:`fit.fitter.fit_capture` (starts, seed, dtype, max_iterations).
     """
     say = progress or (lambda message: None)
-    noise = {"noise_known": noise_known, "noise_known_exactly": noise_known_exactly}
+    noise = {"noise_known": noise_known, "noise_known_exactly": noise_known_exactly, "progress": progress}
     scenes = scenes_from_capture(capture)
     free = tuple(default_free(scenes[0]) if free is None else free)
     say(f"fitting {', '.join(free)} ({solver}; the first fit of a structure includes compilation)")
@@ -102,8 +104,19 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
     if select_model and size_name is not None:
         point_free = ("intensity",) + tuple(n for n in free if n not in ("radiance", size_name))
         say(f"fitting the point model ({', '.join(point_free)}) for model selection")
-        point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"), **noise,
-                            **fit_options)
+        try:
+            point = fit_capture(capture, point_free, solver, albedo=fixed.get("albedo"), **noise,
+                                **fit_options)
+        except OutlierError as error:  # the point model leaves most values unexplained: it is rejected
+            say(f"the point model does not describe the frames ({error}); keeping the area model")
+            k = layout_for(point_free, scenes[0]).size
+            rows.append({"model": "point", "free": list(point_free), "k": k, "chi2": None, "aic": None,
+                         "bic": None, "converged": False, "size_relative_error": None,
+                         "rejected": "more than half of the values are outliers of the point model"})
+            return Analysis(result=area, model="area", reason=(
+                "the area model: the point model leaves more than half of the values beyond 20 sigma "
+                "(fit.outliers.OutlierError)"), verdicts=verdicts, combinations=combinations,
+                unidentified=unidentified, fixed=fixed, selection=tuple(rows))
         rows.append(_row("point", point))
         area_row, point_row = rows
         degenerate = any(v.kind == "intensity" for v in verdicts)

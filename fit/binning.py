@@ -70,3 +70,28 @@ def straddling_blocks(capture, scenes) -> np.ndarray:
         label = np.where(seen, np.asarray(albedo_at(labels, points)), -2.0).reshape(shape + (-1,))
         out.append(np.any(label != label[..., :1], axis=-1))
     return np.stack(out)
+
+
+# Values rendered per model evaluation (poses x values per pose) up to which a fit runs unbinned when
+# the binning is "auto": about 3 s per residual and 14 s per normal-equation evaluation of the
+# footprint model with an occluder on a 2-core CPU (measured on the default capture binned 8 x 8,
+# 12 poses of 12 288 values: bench/default_capture_fit.py).
+AUTO_RENDERED_VALUES = 160_000
+
+
+def auto_binning(shape, poses: int, budget: int = AUTO_RENDERED_VALUES) -> int:
+    """The binning b of ``--binning auto``: 1 when ``poses`` x ny x nx values are within ``budget``,
+    else the smallest even b with poses x (ny // b) x (nx // b) within it (never wider than the frame).
+
+    Args:
+        shape: (ny, nx) of the unbinned frame [px].
+        poses: poses fitted (each is its own rendering of every value).
+        budget: values rendered per model evaluation.
+    """
+    ny, nx = (int(v) for v in shape)
+    if poses * ny * nx <= budget:
+        return 1
+    b = 2
+    while poses * (ny // b) * (nx // b) > budget and b + 2 <= min(ny, nx):
+        b += 2
+    return b

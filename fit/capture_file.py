@@ -14,7 +14,9 @@ the file or field, the value and the unit. The formats are documented in
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -29,6 +31,7 @@ from render.measurement import relative_illumination
 from render.sensor import Sensor
 
 from fit import dark as dark_signal
+from formats.scene_file import scene_from_dict
 
 FORMAT_VERSION = 1
 CAPTURE_FILE = "capture.json"
@@ -39,6 +42,10 @@ MAX_PRNU_RMS = 0.1  # [1]: real sensors have 0.003 to 0.015; 10 % is not a calib
 PIXEL_MAPPINGS = ("camera", "fiducials")
 MIN_FIDUCIALS = 4  # a homography has 8 degrees of freedom, 2 per correspondence
 RAW_SUFFIXES = (".dng", ".nef", ".cr2", ".cr3", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
+
+
+PLACEHOLDER = {"radiance": 1.0, "intensity": 1.0, "albedo": 0.5, "size": [1.0, 1.0], "radius": 1.0}  # values of
+# unknown fields in the pose scenes (the fitter's start scan replaces the free ones) [SI]
 
 
 class CaptureError(ValueError):
@@ -87,6 +94,11 @@ class Capture:
         dark_rate_dn_per_s: with dark frames at two or more exposures, r of
             each value [DN/s]; else None.
         dark_exposure_s: the distinct dark-frame exposures [s]; () without.
+        suspect: (ny, nx) bool, the part of ``hot`` that only the neighbour test found
+            (:func:`fit.dark.neighbour_hot`): a model-free test, which also flags genuine small
+            bright structure (a reference patch a few pixels wide is brighter than most of its
+            same-channel neighbours). The fitter leaves them out of its first solve and readmits
+            those the fitted model explains (:mod:`fit.outliers`); None: none.
     """
 
     directory: Path
@@ -112,6 +124,30 @@ class Capture:
     dark_offset_dn: np.ndarray | None = None
     dark_rate_dn_per_s: np.ndarray | None = None
     dark_exposure_s: tuple = ()
+    suspect: np.ndarray | None = None
+
+    def pose_scenes(self, fill: dict | None = None) -> tuple:
+        """Every pose's :class:`render.scene.Scene` (float64), its unknown (null) fields set from
+        ``fill`` ({"receiver.albedo": 0.5, ...}) or else ``PLACEHOLDER``; parsed and validated once
+        per capture and fill (capture.json was validated on load; the fitter takes these pytrees)."""
+        key = json.dumps(fill or {}, sort_keys=True)
+        cache = self._parsed_scenes
+        if key not in cache:
+            fill = dict(fill or {})
+            scenes = []
+            for data in self.poses:
+                data = copy.deepcopy(data)
+                for name in self.unknown:
+                    section, field = name.split(".", 1)
+                    if data[section].get(field) is None:
+                        data[section][field] = fill.get(name, PLACEHOLDER.get(field))
+                scenes.append(scene_from_dict(data)[0])
+            cache[key] = tuple(scenes)
+        return cache[key]
+
+    @functools.cached_property
+    def _parsed_scenes(self) -> dict:
+        return {}  # a new capture (dataclasses.replace: other poses) starts empty
 
     def dark_signal_dn(self, exposure_s: float) -> np.ndarray | None:
         """Each value's dark signal d(t) [DN] at ``exposure_s`` [s] from the dark frames (the raw
@@ -212,7 +248,9 @@ def load_capture(directory, binning: int = 1) -> Capture:
         raise CaptureError(f"{CAPTURE_FILE}: camera.pixel_mapping must be one of {', '.join(PIXEL_MAPPINGS)}, "
                            f"got {mapping!r}")
     camera = _camera(camera_doc, mapping, (nx, ny))
-    hot = hot_pixels(signal, exposure_s, pose, clipped, sensor, prnu) | dark_hot
+    offset_hot = dark_signal.intercept_hot(signal, exposure_s, pose, clipped, sensor) | dark_hot
+    neighbour_hot = dark_signal.neighbour_hot(signal, exposure_s, clipped, sensor, prnu)
+    hot = offset_hot | neighbour_hot
     x, y = (np.asarray(a, np.float64) for a in pixel_centers(camera))
     response = (np.asarray(sensor.responsivity)[cfa_channels(pattern, (ny, nx))]
                 * _illumination(directory, document, camera))
@@ -226,6 +264,7 @@ def load_capture(directory, binning: int = 1) -> Capture:
         dark_offset_dn=None if dark is None else dark.offset_dn,
         dark_rate_dn_per_s=None if dark is None else dark.rate_dn_per_s,
         dark_exposure_s=() if dark is None else dark.exposure_s,
+        suspect=neighbour_hot & ~offset_hot,
     )
     return capture if binning == 1 else binned(capture, binning)
 
@@ -328,6 +367,8 @@ def binned(capture: Capture, factor: int) -> Capture:
         capture, signal=blocks(capture.signal).sum(-1), clipped=blocks(capture.clipped).any(-1),
         dark_offset_dn=summed(capture.dark_offset_dn), dark_rate_dn_per_s=summed(capture.dark_rate_dn_per_s),
         hot=blocks(capture.hot).any(-1), x_px=centroid(capture.x_px), y_px=centroid(capture.y_px),
+        suspect=None if capture.suspect is None else (
+            blocks(capture.hot).any(-1) & ~blocks(capture.hot & ~capture.suspect).any(-1)),
         response=block_response, peak_share=response.max(axis=-1) / block_response,
         binning=factor)
 

@@ -7,7 +7,6 @@ fitting many captures of the same shape compiles once.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import time
@@ -17,17 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-from fit import goodness, model, outliers
+from fit import evaluate, goodness, model, outliers
 from fit.binning import straddling_blocks
-from fit.capture_file import SATURATION_MARGIN_DN, Capture
+from fit.capture_file import PLACEHOLDER, SATURATION_MARGIN_DN, Capture  # noqa: F401  (PLACEHOLDER: public here too)
 from fit.identify import diagnose
 from fit.regions import region_maps
 from fit.solvers import MAX_ITERATIONS, Solution, make_solver, solve
+from fit.evaluate import PoseByPose, WholeProgram
 from render.measurement import footprint_radiance, shadow_kink_in_footprint
 from render.scene import RectLight
-from shadowfit.scene_file import scene_from_dict
 
-PLACEHOLDER = {"radiance": 1.0, "intensity": 1.0, "albedo": 0.5, "size": [1.0, 1.0], "radius": 1.0}  # start values of unknown fields [SI]
 CLIP_GUARD_SIGMA = 4.0  # [1]: pixels predicted within this many sigma of the white level are left out
 START_AGREEMENT_SIGMA = 1e-3  # [standard errors]: a start whose optimum is this close reached the kept one
 SIZE_CANDIDATES = (0.05, 0.1, 0.2, 0.4, 0.8)  # start sizes tried, times the light's distance to the receiver [1]
@@ -114,23 +112,14 @@ def default_free(scene) -> tuple[str, ...]:
 
 
 def scenes_from_capture(capture: Capture, fill: dict | None = None) -> tuple:
-    """Every pose's scene, unknown (null) fields set from ``fill`` or placeholders.
+    """Every pose's scene, unknown (null) fields set from ``fill`` or placeholders
+    (:meth:`fit.capture_file.Capture.pose_scenes`: parsed once per capture).
 
     Args:
         capture: the loaded capture.
         fill: {"light.size": [w, h], ...} start values for unknown fields.
     """
-    fill = dict(fill or {})
-    scenes = []
-    for data in capture.poses:
-        data = copy.deepcopy(data)
-        for name in capture.unknown:
-            section, key = name.split(".", 1)
-            if data[section].get(key) is None:
-                data[section][key] = fill.get(name, PLACEHOLDER.get(key))
-        scene, _ = scene_from_dict(data)
-        scenes.append(scene)
-    return tuple(scenes)
+    return capture.pose_scenes(fill)
 
 
 def measurement_of(capture: Capture, kind: str = "footprint") -> model.Measurement:
@@ -222,8 +211,9 @@ def _psf_grid(capture: Capture, measurement: model.Measurement):
 
 
 def _functions(layout, frame_pose, mapping, solver, max_iterations, measurement: model.Measurement | None = None):
-    """(residual, jacobian, solve), jitted; residual and Jacobian are shared by every fit of this
-    structure whatever the solver, so they compile once."""
+    """(residual, jacobian, solve), jitted: the whole-program model of every frame (jaxopt's
+    solvers; the default "lm" works pose by pose, :mod:`fit.evaluate`); residual and Jacobian are
+    shared by every fit of this structure whatever the solver, so they compile once."""
     measurement = model.Measurement() if measurement is None else measurement
     key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
            frame_pose, mapping, measurement)
@@ -242,7 +232,27 @@ def _functions(layout, frame_pose, mapping, solver, max_iterations, measurement:
     return residual, jacobian, solvers[(solver, max_iterations)]
 
 
-def initial_theta(layout, scenes, residual, args) -> np.ndarray:
+def least_squares(layout, capture: Capture, scenes, data: model.Observations, measurement: model.Measurement,
+                  solver: str = "lm", max_iterations: int = MAX_ITERATIONS, dtype=jnp.float64, progress=None):
+    """(problem, compiled): the fit's least-squares problem and, for jaxopt's solvers, their
+    compiled solve (None for the direct LM).
+
+    "lm" gets :class:`fit.evaluate.PoseByPose` (pose by pose, normal equations without the
+    Jacobian; ``progress(done, total)`` after each pose); the jaxopt solvers get
+    :class:`fit.evaluate.WholeProgram` (one program of every frame, its Jacobian materialized).
+    """
+    frame_pose = tuple(int(p) for p in capture.pose)
+    base_center = jnp.asarray(model.light_center(scenes[0].light))
+    args = cast_floats((data, scenes, base_center, capture.camera, capture.sensor), dtype)
+    if solver == "lm":
+        return PoseByPose(layout, capture.pixel_mapping, measurement, *args, frame_pose=frame_pose,
+                          progress=progress), None
+    residual, jacobian, compiled = _functions(layout, frame_pose, capture.pixel_mapping, solver, max_iterations,
+                                              measurement)
+    return WholeProgram(residual, jacobian, args), compiled
+
+
+def initial_theta(layout, scenes, problem) -> np.ndarray:
     """A closed-form start: for each candidate size (a scan over SIZE_CANDIDATES times the light's
     distance), the emission that best fits linearly (the signal is proportional to it); the
     candidate with the lowest chi^2 wins.
@@ -250,10 +260,9 @@ def initial_theta(layout, scenes, residual, args) -> np.ndarray:
     Args:
         layout: the free parameters.
         scenes: every pose's scene (float64).
-        residual: the fit's residual function.
-        args: its data arguments (observations, scenes, base centre, camera, sensor).
+        problem: the fit's least-squares problem (:func:`least_squares`).
     """
-    data = args[0]
+    data = problem.observations
     scene = scenes[0]
     theta = np.zeros(layout.size)
     for name in layout.names:
@@ -276,7 +285,7 @@ def initial_theta(layout, scenes, residual, args) -> np.ndarray:
             width = layout.slices[size_names[0]]
             aspect = _aspect(scene.light) if size_names[0] == "size" else np.ones(1)
             trial[width] = np.log(candidate * aspect)
-        residuals = np.asarray(residual(jnp.asarray(trial), *args), np.float64)
+        residuals = problem.residuals(trial)
         if emission is not None:  # the signal is proportional to the emission: its best scale is linear
             weighted_data = np.asarray((data.signal * data.weight).ravel(), np.float64)
             weighted_model = weighted_data - residuals  # w p1, with unit emission (its log is 0)
@@ -317,7 +326,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
                 max_iterations: int = MAX_ITERATIONS, albedo: float | None = None,
                 noise_known: bool = True, starts: int = 1, seed: int = 0,
                 dtype=jnp.float64, noise_known_exactly: bool = False,
-                measurement: str = "footprint") -> FitResult:
+                measurement: str = "footprint", progress=None) -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -344,6 +353,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         seed: the random starts' seed.
         dtype: float dtype of the model evaluation (jnp.float64 or
             jnp.float32); the solver's bookkeeping stays float64.
+        progress: optional callable(message): a line per solver iteration (the direct LM's).
 
     After the first solve, values beyond ``fit.outliers.OUTLIER_SIGMA`` of
     the prediction are left out and the fit repeated until that set is
@@ -365,59 +375,55 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     scenes = scenes_from_capture(capture, None if albedo is None else {"receiver.albedo": albedo})
     free = default_free(scenes[0]) if free is None else tuple(free)
     layout = model.layout_for(free, scenes[0])
-    frame_pose = tuple(int(p) for p in capture.pose)
     measured_by = measurement_of(capture, measurement)
-    residual, jacobian, compiled = _functions(layout, frame_pose, capture.pixel_mapping, solver, max_iterations,
-                                              measured_by)
     valid = footprint_valid(capture, scenes, measured_by)
     data = observations(capture, scenes, measured_by, valid)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
-    args = cast_floats((data, scenes, base_center, capture.camera, capture.sensor), dtype)
-    theta0 = initial_theta(layout, scenes, residual, args)
+    problem, compiled = least_squares(layout, capture, scenes, data, measured_by, solver, max_iterations, dtype)
+    theta0 = initial_theta(layout, scenes, problem)
     for name, value in (start or {}).items():
         theta0[layout.slices[name]] = model.to_theta(name, value)
     timings["start"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    trials = [solve(compiled, residual, jacobian, theta, args, solver, max_iterations)
+
+    def iteration_progress(iteration, chi2):
+        if progress is not None:
+            progress(f"iteration {iteration}: chi2 = {chi2:.8g}")
+
+    trials = [solve(problem, theta, solver, compiled, max_iterations, progress=iteration_progress)
               for theta in [theta0] + random_starts(layout, scenes[0], theta0, starts - 1, seed)]
     solution = best_start = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
     found = None
     if np.all(np.isfinite(solution.theta)):  # the reweighted solves, leaving out the outliers
-        solution, args, found = _without_outliers(capture, solution, args, residual, jacobian, compiled, solver,
-                                                  max_iterations, layout, args[1], args[2], measured_by)
+        allowed = fitted_mask(unsuspected(capture), scenes, measured_by, valid).reshape(weight_shape(capture))
+        solution, problem, found = _without_outliers(capture, solution, problem, compiled, solver, max_iterations,
+                                                     layout, scenes, base_center, measured_by, iteration_progress,
+                                                     allowed)
     timings["compile_and_solve"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    result = summarise(layout, solution, np.asarray(jacobian(jnp.asarray(solution.theta), *args), np.float64),
-                       int(np.count_nonzero(np.asarray(args[0].weight))), scenes, base_center, timings)
-    summary = {"frames": int(len(capture.signal)), "values": int(np.asarray(args[0].weight).size),
+    weight = np.asarray(problem.observations.weight)
+    normal, _, final_residuals = problem.normal_equations(solution.theta)
+    result = summarise(layout, solution, normal, int(np.count_nonzero(weight)), scenes, base_center, timings)
+    summary = {"frames": int(len(capture.signal)), "values": int(weight.size),
                "used": result.used, "binning": int(capture.binning), "pixel_mapping": capture.pixel_mapping,
-               "dtype": str(np.dtype(args[0].signal.dtype)), "image_shape": list(capture.x_px.shape),
+               "dtype": str(np.dtype(problem.observations.signal.dtype)), "image_shape": list(capture.x_px.shape),
                "measurement": {"kind": measured_by.kind, "footprint_px": measured_by.width_px,
                                "gauss_legendre_order": measured_by.order if measured_by.kind == "footprint" else None,
                                "psf_sigma_px": measured_by.psf_sigma_px * capture.binning,
                                "values_left_out_as_inexact": int(np.count_nonzero(
                                    capture.usable & ~valid[capture.pose]))}}
-    result = dataclasses.replace(result, observations=args[0], starts=start_agreement(trials, best_start, result),
-                                 data=summary, outliers=found)
+    result = dataclasses.replace(result, observations=problem.observations,
+                                 starts=start_agreement(trials, best_start, result), data=summary, outliers=found)
     mismatched = result.reduced_chi2 > goodness.mismatch_limit(result.dof) and np.isfinite(result.chi2)
     if not noise_known or (mismatched and not noise_known_exactly):
         result = scaled_by_reduced_chi2(result)
     if mismatched:
-        where = goodness.where_mismatched(
-            np.asarray(residual(jnp.asarray(result.theta), *args), np.float64).reshape(args[0].weight.shape),
-            np.asarray(args[0].weight) > 0, capture.x_px.shape, region_maps(capture, result.scenes))
+        where = goodness.where_mismatched(final_residuals.reshape(weight.shape), weight > 0, capture.x_px.shape,
+                                          region_maps(capture, result.scenes))
         result = dataclasses.replace(result, model_mismatch=goodness.verdict(
             result.chi2, result.dof, where, scaled=not noise_known or not noise_known_exactly))
     timings["covariance"] = time.perf_counter() - clock
     return result
-
-
-def _predicted(residual, theta, args) -> np.ndarray:
-    """Predicted black-subtracted DN of every value and frame (F, N), masked ones too."""
-    data = args[0]
-    unit = dataclasses.replace(data, weight=jnp.ones_like(data.weight))  # residual = measured - predicted
-    difference = np.asarray(residual(jnp.asarray(theta), unit, *args[1:]), np.float64).reshape(data.signal.shape)
-    return np.asarray(data.signal, np.float64) - difference
 
 
 def kink_free(capture: Capture, scenes, measurement: model.Measurement) -> np.ndarray:
@@ -453,16 +459,35 @@ def _kinks(scene, camera, x, y, width_px, homography):
 KINK_ROUNDS = 3  # times the kink mask is recomputed from the fitted scenes before it must be stable
 
 
-def _without_outliers(capture, solution, args, residual, jacobian, compiled, solver, max_iterations,
-                      layout=None, scenes=(), base_center=None, measurement=None):
-    """The outlier loop of :mod:`fit.outliers` around the solver: returns (solution, args, Outliers).
+def unsuspected(capture: Capture) -> Capture:
+    """The capture with the neighbour test's suspects (``capture.suspect``) no longer hot."""
+    if capture.suspect is None:
+        return capture
+    return dataclasses.replace(capture, hot=capture.hot & ~capture.suspect, suspect=None)
+
+
+def weight_shape(capture: Capture) -> tuple[int, int]:
+    """(F, N): frames x values, the shape of a fit's weights."""
+    return (len(capture.signal), capture.x_px.size)
+
+
+def _without_outliers(capture, solution, problem, compiled, solver, max_iterations, layout=None, scenes=(),
+                      base_center=None, measurement=None, progress=None, allowed=None):
+    """The outlier loop of :mod:`fit.outliers` around the solver: returns (solution, problem, Outliers).
+
+    ``allowed`` (F, N): the values the loop may use, the first solve's and the neighbour test's
+    suspects (readmitted where the fitted model explains them; :attr:`fit.capture_file.Capture.suspect`);
+    None: the first solve's.
 
     Every refit weights the values by the noise model at the current prediction (:func:`guarded_weights`
     explains why); the loop refits at least once, so the first solve's weights from the measured
     values never reach the result. One reweighted solve suffices: fixed smooth weights give an
     unbiased estimating equation, whatever small error the prediction they come from has."""
-    usable = np.asarray(args[0].weight) > 0
-    state = {"solution": solution, "args": args}
+    usable = np.asarray(problem.observations.weight) > 0
+    if allowed is not None:
+        usable = usable | allowed
+    signal = np.asarray(problem.observations.signal, np.float64)
+    state = {"solution": solution, "problem": problem}
 
     def fitted_scenes():
         theta = jnp.asarray(state["solution"].theta)
@@ -472,17 +497,17 @@ def _without_outliers(capture, solution, args, residual, jacobian, compiled, sol
     candidates = usable & mask
 
     def z_of():
-        predicted = _predicted(residual, state["solution"].theta, state["args"])
+        predicted = state["problem"].predicted(state["solution"].theta)
         sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
-        return (np.asarray(args[0].signal, np.float64) - predicted) / sigma
+        return (signal - predicted) / sigma
 
     def refit(mask):
-        predicted = _predicted(residual, state["solution"].theta, state["args"])
+        predicted = state["problem"].predicted(state["solution"].theta)
         weight = guarded_weights(capture, predicted, candidates & ~mask)
-        new_args = (dataclasses.replace(args[0], weight=jnp.asarray(weight, args[0].weight.dtype)),) + args[1:]
-        new = solve(compiled, residual, jacobian, state["solution"].theta, new_args, solver, max_iterations)
+        new_problem = problem.reweighted(weight)
+        new = solve(new_problem, state["solution"].theta, solver, compiled, max_iterations, progress=progress)
         if np.all(np.isfinite(new.theta)):
-            state["solution"], state["args"] = new, new_args
+            state["solution"], state["problem"] = new, new_problem
         else:  # diverged (a degenerate model): keep the last finite solve, reported as not converged
             state["solution"] = dataclasses.replace(state["solution"], converged=False)
 
@@ -493,7 +518,7 @@ def _without_outliers(capture, solution, args, residual, jacobian, compiled, sol
             break
         candidates = usable & mask
         found = outliers.reject(candidates, z_of, refit)
-    return state["solution"], state["args"], found
+    return state["solution"], state["problem"], found
 
 
 def capture_prnu(capture) -> float:
@@ -504,7 +529,7 @@ def capture_prnu(capture) -> float:
 def predicted_values(capture: Capture, result: FitResult, albedo: float | None = None) -> np.ndarray:
     """The fitted model's black-subtracted DN of every value and frame, masked ones too, (F, ny, nx).
 
-    Evaluated with the fit's own compiled residual function (no new compilation).
+    Evaluated with the fit's own compiled model (no new compilation).
 
     Args:
         capture: the capture the result was fitted to.
@@ -512,15 +537,11 @@ def predicted_values(capture: Capture, result: FitResult, albedo: float | None =
         albedo: the albedo the fit held fixed (``fit_capture``'s ``albedo``), if any.
     """
     scenes = scenes_from_capture(capture, None if albedo is None else {"receiver.albedo": albedo})
-    residual, _, _ = _functions(result.layout, tuple(int(p) for p in capture.pose), capture.pixel_mapping,
-                                result.solution.solver, MAX_ITERATIONS,
-                                measurement_of(capture, result.data["measurement"]["kind"]))
     data = result.observations
-    unit = dataclasses.replace(data, weight=jnp.ones_like(data.weight))  # residual = measured - predicted
-    base_center = jnp.asarray(model.light_center(scenes[0].light))
-    args = cast_floats((unit, scenes, base_center, capture.camera, capture.sensor), data.signal.dtype)
-    difference = np.asarray(residual(jnp.asarray(result.theta), *args), np.float64).reshape(data.signal.shape)
-    return (np.asarray(data.signal, np.float64) - difference).reshape(capture.signal.shape)
+    problem, _ = least_squares(result.layout, capture, scenes, data,
+                               measurement_of(capture, result.data["measurement"]["kind"]), result.solution.solver,
+                               MAX_ITERATIONS, data.signal.dtype)
+    return problem.predicted(result.theta).reshape(capture.signal.shape)
 
 
 def cast_floats(tree, dtype):
@@ -567,16 +588,16 @@ def scaled_by_reduced_chi2(result: FitResult) -> FitResult:
     return dataclasses.replace(result, covariance_theta=result.covariance_theta * factor, standard_errors=errors)
 
 
-def summarise(layout, solution: Solution, jac: np.ndarray, used: int, scenes, base_center, timings) -> FitResult:
-    """Covariance (J^T J)^-1 of the whitened problem (the noise model is absolute), the delta method
-    to natural values, correlations and singular values."""
-    if not np.all(np.isfinite(jac)):  # the solver left the physical range (solution.converged is False)
-        jac = np.full_like(jac, np.nan)
-        singular = np.full(min(jac.shape), np.nan)
+def summarise(layout, solution: Solution, normal: np.ndarray, used: int, scenes, base_center, timings) -> FitResult:
+    """Covariance (J^T J)^-1 of the whitened problem (the noise model is absolute; ``normal`` is
+    J^T J at the optimum), the delta method to natural values, correlations and singular values."""
+    normal = np.asarray(normal, np.float64)
+    if not np.all(np.isfinite(normal)):  # the solver left the physical range (solution.converged is False)
+        singular = np.full(layout.size, np.nan)
         covariance = np.full((layout.size, layout.size), np.nan)
     else:
-        singular = np.linalg.svd(jac, compute_uv=False)
-        covariance = np.linalg.pinv(jac.T @ jac)
+        singular, _ = evaluate.spectrum(normal)
+        covariance = np.linalg.pinv(normal)
     sigma_theta = np.sqrt(np.diag(covariance))
     correlation = covariance / np.outer(sigma_theta, sigma_theta)
     values, errors = {}, {}
@@ -588,7 +609,7 @@ def summarise(layout, solution: Solution, jac: np.ndarray, used: int, scenes, ba
     return FitResult(layout=layout, theta=solution.theta, values=values, standard_errors=errors,
                      covariance_theta=covariance, correlation=correlation, chi2=2.0 * solution.cost,
                      dof=used - layout.size, solution=solution, singular_values=singular, scenes=fitted,
-                     timings_s=timings, verdicts=tuple(diagnose(layout, jac)) if np.all(np.isfinite(jac)) else (),
+                     timings_s=timings, verdicts=tuple(diagnose(layout, normal)) if np.all(np.isfinite(normal)) else (),
                      used=used)
 
 
@@ -623,20 +644,17 @@ def cramer_rao_bound(capture: Capture, truth: dict, free, solver: str = "lm", me
     scenes = scenes_from_capture(capture)
     layout = model.layout_for(tuple(free), scenes[0])
     measured_by = measurement_of(capture, measurement)
-    residual, jacobian, _ = _functions(layout, tuple(int(p) for p in capture.pose), capture.pixel_mapping, solver,
-                                       MAX_ITERATIONS, measured_by)
     data = observations(capture, scenes, measured_by)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
-    theta = jnp.asarray(true_theta(layout, truth["scene"]))
-    mask = np.asarray(data.weight) > 0  # fitted_mask, as observations() applied it
-    true_scenes = tuple(model.apply(theta, layout, scene, base_center) for scene in scenes)
+    theta = true_theta(layout, truth["scene"])
+    # the fitter's masks: fitted_mask, the neighbour test's suspects readmitted (the model explains them)
+    mask = fitted_mask(unsuspected(capture), scenes, measured_by).reshape(weight_shape(capture))
+    true_scenes = tuple(model.apply(jnp.asarray(theta), layout, scene, base_center) for scene in scenes)
     mask &= kink_free(capture, true_scenes, measured_by)  # the fit leaves out the kinks where they truly are
-    unit = dataclasses.replace(data, weight=jnp.asarray(mask, jnp.float64))
-    expected = np.asarray(data.signal) - np.asarray(residual(theta, unit, scenes, base_center, capture.camera,
-                                                             capture.sensor)).reshape(data.signal.shape)
+    problem, _ = least_squares(layout, capture, scenes, data, measured_by, solver)
+    expected = problem.predicted(theta)
     weight = guarded_weights(capture, expected, mask)  # the fitter's selection
-    weighted = dataclasses.replace(data, weight=jnp.asarray(weight))
-    jac = np.asarray(jacobian(theta, weighted, scenes, base_center, capture.camera, capture.sensor), np.float64)
-    sigma_theta = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
+    normal, _, _ = problem.reweighted(weight).normal_equations(theta)
+    sigma_theta = np.sqrt(np.diag(np.linalg.inv(normal)))
     return {name: model.natural_jacobian(name, np.asarray(theta)[layout.slices[name]]) * sigma_theta[layout.slices[name]]
             for name in layout.names}

@@ -47,12 +47,16 @@ class Verdict:
     message: str
 
 
-def diagnose(layout, jacobian) -> list[Verdict]:
-    """The unresolved directions of a whitened Jacobian (M, P) for ``layout``."""
-    jacobian = np.asarray(jacobian, np.float64)
-    if jacobian.shape[1] == 0:
+def diagnose(layout, normal) -> list[Verdict]:
+    """The unresolved directions of a whitened problem for ``layout``, from its normal matrix
+    J^T J (P, P) (the singular values and right singular vectors of the Jacobian J are the square
+    roots of its eigenvalues and its eigenvectors: :func:`fit.evaluate.spectrum`)."""
+    from fit.evaluate import spectrum
+
+    normal = np.asarray(normal, np.float64)
+    if normal.shape[0] == 0:
         return []
-    _, singular, vt = np.linalg.svd(jacobian, full_matrices=False)
+    singular, vt = spectrum(normal)
     largest = singular[0] if singular.size else 0.0
     owner = []
     for name in layout.names:

@@ -110,7 +110,8 @@ def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int 
 
     if solver == "lm":
         def direct(theta0, *data):
-            return _direct_levenberg_marquardt(guarded, guarded_jacobian, theta0, data, max_iterations, tol)
+            return direct_levenberg_marquardt(MaterializedProblem(residual_fun, jacobian_fun, data), theta0,
+                                              max_iterations, tol)
         return direct
     if solver == "jaxopt-lm":
         algorithm = _LevenbergMarquardt(residual_fun=guarded, maxiter=max_iterations, tol=tol,
@@ -174,24 +175,30 @@ class _DenseGaussNewton(jaxopt.GaussNewton):
         return jacobian.T @ (jacobian @ vec)
 
 
-def _direct_levenberg_marquardt(residual_fun, jacobian_fun, theta0, data, max_iterations: int, tol: float):
-    """Levenberg-Marquardt on the normal equations (J^T J + mu I) step = -J^T r, in NumPy around the
-    compiled residual and Jacobian (Levenberg's damping, as jaxopt's; mu / 3 after an accepted
-    step, mu x 4 after a rejected one).
+def direct_levenberg_marquardt(problem, theta0, max_iterations: int = MAX_ITERATIONS,
+                               tol: float = GRADIENT_TOLERANCE, progress=None):
+    """Levenberg-Marquardt on the normal equations (J^T J + mu I) step = -J^T r of a problem with
+    ``residuals(theta)`` and ``normal_equations(theta) -> (J^T J, J^T r, residuals)`` (float64
+    NumPy; :mod:`fit.evaluate`), in NumPy around its compiled model (Levenberg's damping, as
+    jaxopt's; mu / 3 after an accepted step, mu x 4 after a rejected one). The Jacobian itself is
+    never needed. Non-finite residuals (a step out of the physical range) reject the step; non-finite
+    normal-equation entries count as 0.
 
     Stops when |J^T r| < tol [sigma], when a step changes theta by less than STEP_TOLERANCE
-    relatively, or after ``max_iterations`` Jacobians. Returns (theta, iterations, gradient norm)
-    like a jaxopt run; :func:`solve` then polishes and judges convergence.
+    relatively, or after ``max_iterations`` normal-equation evaluations. Returns (theta, iterations,
+    gradient norm) like a jaxopt run; :func:`solve` then polishes and judges convergence.
+
+    Args:
+        progress: optional callable(iteration, chi2) after each accepted or final step.
     """
     theta = np.asarray(theta0, np.float64)
-    residuals = np.asarray(residual_fun(jnp.asarray(theta), *data), np.float64)
+    residuals = _guarded(problem.residuals(theta))
     cost = float(residuals @ residuals)
     mu, iterations, gradient_norm = None, 0, float("inf")
     while iterations < max_iterations:
-        jacobian = np.asarray(jacobian_fun(jnp.asarray(theta), *data), np.float64)
+        normal, gradient, _ = problem.normal_equations(theta)
+        normal, gradient = _zero_nonfinite(normal), _zero_nonfinite(gradient)
         iterations += 1
-        normal = jacobian.T @ jacobian
-        gradient = jacobian.T @ residuals
         gradient_norm = float(np.linalg.norm(gradient))
         if gradient_norm < tol:
             break
@@ -205,7 +212,7 @@ def _direct_levenberg_marquardt(residual_fun, jacobian_fun, theta0, data, max_it
                 mu *= DAMPING_UP
                 continue
             trial = theta + step
-            trial_residuals = np.asarray(residual_fun(jnp.asarray(trial), *data), np.float64)
+            trial_residuals = _guarded(problem.residuals(trial))
             trial_cost = float(trial_residuals @ trial_residuals)
             if np.isfinite(trial_cost) and trial_cost <= cost:
                 converged_step = bool(np.all(np.abs(step) <= STEP_TOLERANCE * (np.abs(theta) + STEP_TOLERANCE)))
@@ -216,9 +223,21 @@ def _direct_levenberg_marquardt(residual_fun, jacobian_fun, theta0, data, max_it
             if mu > 1e12 * float(np.max(np.diag(normal))):  # no step lowers chi^2: at the optimum to rounding
                 converged_step = True
                 break
+        if progress is not None:
+            progress(iterations, cost)
         if converged_step:
             break
     return theta, iterations, gradient_norm
+
+
+def _guarded(residuals) -> np.ndarray:
+    residuals = np.asarray(residuals, np.float64)
+    return np.where(np.isfinite(residuals), residuals, NONFINITE_PENALTY)
+
+
+def _zero_nonfinite(values) -> np.ndarray:
+    values = np.asarray(values, np.float64)
+    return np.where(np.isfinite(values), values, 0.0)
 
 
 def _finite_or_penalty(residuals):
@@ -227,9 +246,38 @@ def _finite_or_penalty(residuals):
     return jnp.where(jnp.isfinite(residuals), residuals, NONFINITE_PENALTY)
 
 
-def solve(compiled: Callable, residual_fun: Callable, jacobian_fun: Callable, theta0, data, solver: str,
-          max_iterations: int = MAX_ITERATIONS) -> Solution:
-    """Run a solver from :func:`make_solver` and report honestly whether it converged.
+@dataclasses.dataclass
+class MaterializedProblem:
+    """A least-squares problem from a residual function and its materialized Jacobian (M, P) with
+    their data: the interface of :class:`fit.evaluate.PoseByPose` (``residuals``,
+    ``normal_equations``) for jaxopt's solvers and for small problems."""
+
+    residual_fun: Callable
+    jacobian_fun: Callable
+    data: tuple
+
+    def residuals(self, theta) -> np.ndarray:
+        return np.asarray(self.residual_fun(jnp.asarray(theta), *self.data), np.float64)
+
+    def normal_equations(self, theta):
+        residuals = self.residuals(theta)
+        jacobian = np.asarray(self.jacobian_fun(jnp.asarray(theta), *self.data), np.float64)
+        return jacobian.T @ jacobian, jacobian.T @ residuals, residuals
+
+
+def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
+          max_iterations: int = MAX_ITERATIONS, progress=None) -> Solution:
+    """Run a solver and report honestly whether it converged.
+
+    Args:
+        problem: ``residuals(theta)`` and ``normal_equations(theta)`` (:class:`fit.evaluate.PoseByPose`
+            or :class:`MaterializedProblem`).
+        theta0: the start.
+        solver: its name (:data:`SOLVERS`).
+        compiled: for the jaxopt solvers, ``solve(theta0, *data) -> (theta, iterations, error)`` from
+            :func:`make_solver` (its data are ``problem.data``); None for the direct LM, which works on
+            the problem's normal equations.
+        progress: optional callable(iteration, chi2) of the direct LM.
 
     The solver's point is polished by Gauss-Newton steps (at most
     ``MAX_POLISH_STEPS``, each kept only if it lowers chi^2 or moves theta
@@ -243,39 +291,44 @@ def solve(compiled: Callable, residual_fun: Callable, jacobian_fun: Callable, th
     ``FLOAT32_NEWTON_DECREMENT_TOLERANCE``, 3e-2), whatever the solver's own
     stopping test said. The solver may therefore stop early (``STEP_TOLERANCE``).
     """
-    tolerance = (FLOAT32_NEWTON_DECREMENT_TOLERANCE if jax.tree.leaves(data)[0].dtype == jnp.float32
+    from fit.evaluate import gauss_newton_step
+
+    tolerance = (FLOAT32_NEWTON_DECREMENT_TOLERANCE if _model_dtype(problem) == jnp.float32
                  else NEWTON_DECREMENT_TOLERANCE)
-    theta, iterations, _ = compiled(jnp.asarray(theta0), *data)
+    if compiled is None:
+        theta, iterations, _ = direct_levenberg_marquardt(problem, theta0, max_iterations, progress=progress)
+    else:
+        theta, iterations, _ = compiled(jnp.asarray(theta0), *problem.data)
     theta = np.asarray(theta, np.float64)
-    residuals, jacobian = _evaluate(residual_fun, jacobian_fun, theta, data)
-    decrement, gradient, polishes = float("nan"), np.full(len(theta), np.nan), 0
-    while _finite(theta, residuals, jacobian):
-        gradient = jacobian.T @ residuals
-        step, *_ = np.linalg.lstsq(jacobian, residuals, rcond=None)
+    normal, gradient, residuals = problem.normal_equations(theta)
+    decrement, polishes = float("nan"), 0
+    while _finite(theta, residuals, normal, gradient):
+        step = gauss_newton_step(normal, gradient)
         decrement = float(gradient @ step)  # predicted chi^2 decrease of the remaining Gauss-Newton step
         if decrement <= POLISHED_DECREMENT or polishes == MAX_POLISH_STEPS:
             break
         # A Gauss-Newton step from near the optimum converges quadratically; kept only if it lowers chi^2.
         polished = theta - step
-        polished_residuals, polished_jacobian = _evaluate(residual_fun, jacobian_fun, polished, data)
+        polished_normal, polished_gradient, polished_residuals = problem.normal_equations(polished)
         polishes += 1
         # Within 1e-3 standard errors the chi^2 comparison is rounding; the Gauss-Newton step is then exact.
         # (the diagonal of a near-singular pinv can round below 0 far from the optimum: clipped)
-        small = np.all(np.abs(step) <= 1e-3 * np.sqrt(np.maximum(np.diag(np.linalg.pinv(jacobian.T @ jacobian)), 0.0)))
-        if not (_finite(polished, polished_residuals, polished_jacobian)
+        small = np.all(np.abs(step) <= 1e-3 * np.sqrt(np.maximum(np.diag(np.linalg.pinv(normal)), 0.0)))
+        if not (_finite(polished, polished_residuals, polished_normal, polished_gradient)
                 and (small or polished_residuals @ polished_residuals <= residuals @ residuals)):
             break
-        theta, residuals, jacobian = polished, polished_residuals, polished_jacobian
-    finite = _finite(theta, residuals, jacobian)  # False: a solver that left the physical range, reported
+        theta, residuals, normal, gradient = polished, polished_residuals, polished_normal, polished_gradient
+    finite = _finite(theta, residuals, normal, gradient)  # False: a solver that left the physical range, reported
     return Solution(theta=theta, cost=float(0.5 * residuals @ residuals) if finite else float("nan"),
                     iterations=int(iterations), converged=finite and decrement <= tolerance,
                     gradient_norm=float(np.linalg.norm(gradient)), solver=solver, newton_decrement=decrement)
 
 
-def _evaluate(residual_fun, jacobian_fun, theta, data):
-    theta = jnp.asarray(theta)
-    return (np.asarray(residual_fun(theta, *data), np.float64), np.asarray(jacobian_fun(theta, *data), np.float64))
+def _model_dtype(problem):
+    data = getattr(problem, "data", None)
+    leaves = jax.tree.leaves(data)
+    return leaves[0].dtype if leaves else jnp.float64
 
 
-def _finite(theta, residuals, jacobian) -> bool:
-    return bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian)))
+def _finite(*arrays) -> bool:
+    return bool(all(np.all(np.isfinite(np.asarray(a))) for a in arrays))

@@ -180,9 +180,11 @@ def _add_fit(commands) -> None:
     fit_parser.add_argument("--scene", metavar="SCENE.json",
                             help="the scene to fit (docs/scene.md), in place of capture.json's; only for a "
                             "capture with one pose. Its values are the fixed values and the free ones' defaults")
-    fit_parser.add_argument("--binning", type=int, default=1, metavar="B",
-                            help="sum B x B pixel blocks (B even; default 1, no binning): about B^2 times "
-                            "faster, at a bias second order in the block size (docs/result.md)")
+    fit_parser.add_argument("--binning", default="auto", metavar="B",
+                            help="sum B x B pixel blocks (B even, or 1 for none): about B^2 times faster; blocks "
+                            "with an edge inside are left out (docs/result.md). Default auto: 1 when poses x "
+                            "pixels is at most 160000 values per model evaluation, else the smallest even B "
+                            "within it (the default capture: 8); the chosen B is printed")
     fit_parser.add_argument("--starts", type=int, default=1, metavar="N",
                             help="solve from N starts (the closed-form one and N - 1 random ones off by up to "
                             "3x) and keep the best; RESULT.json says how many reached it (default 1)")
@@ -360,6 +362,18 @@ def main(argv=None) -> int:
         message = " ".join(str(error).split()) or type(error).__name__
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return USAGE_ERROR
+    except MemoryError:
+        print(f"{PROG}: error: {OUT_OF_MEMORY}", file=sys.stderr)
+        return USAGE_ERROR
+    except jax.errors.JaxRuntimeError as error:
+        if "RESOURCE_EXHAUSTED" not in str(error):
+            raise
+        print(f"{PROG}: error: {OUT_OF_MEMORY}", file=sys.stderr)
+        return USAGE_ERROR
+
+
+OUT_OF_MEMORY = ("out of memory (host or accelerator): nothing was written; bin the frames (--binning B, "
+                 "fewer values per pose), fit fewer poses (--poses), or use a smaller plan")
 
 
 def _render(args) -> int:
@@ -428,7 +442,8 @@ def _synth(args) -> int:
 def _fit(args) -> int:
     """The ``fit`` subcommand."""
     from fit.analysis import analyse
-    from fit.capture_file import load_capture, select_poses, with_scene
+    from fit.binning import AUTO_RENDERED_VALUES, auto_binning
+    from fit.capture_file import binned, load_capture, select_poses, with_scene
     from fit.model import UNITS
     from fit.outliers import OutlierError
     from shadowfit.pipeline import fit_outputs, read_truth
@@ -444,20 +459,26 @@ def _fit(args) -> int:
             raise _CliError(str(error)) from None
     if args.starts < 1:
         raise _CliError(f"--starts must be >= 1, got {args.starts}")
-    if args.binning != 1 and (args.binning < 2 or args.binning % 2):
-        raise _CliError(f"--binning must be 1 or an even number of pixels (whole 2 x 2 Bayer cells), "
-                        f"got {args.binning} px")
+    binning = _binning_argument(args.binning)
     scene = None if args.scene is None else scene_to_dict(load_scene(args.scene, jnp.float64)[0])
     free = None if args.free is None else tuple(n.strip() for n in args.free.split(",") if n.strip())
     say = lambda message: print(f"{PROG}: fit: {message}", file=sys.stderr, flush=True)  # noqa: E731
     say(f"loading {args.capture}")
-    capture = load_capture(args.capture, binning=args.binning)
+    capture = load_capture(args.capture)
     if args.poses is not None:
         capture = select_poses(capture, _pose_list(args.poses))
     if scene is not None:
         capture = with_scene(capture, scene)
+    if binning is None:
+        binning = auto_binning(capture.signal.shape[1:], len(set(int(p) for p in capture.pose)))
+        if binning > 1:
+            say(f"binning {binning} x {binning} px (auto: {len(set(int(p) for p in capture.pose))} poses of "
+                f"{capture.signal.shape[2]} x {capture.signal.shape[1]} px exceed {AUTO_RENDERED_VALUES} values "
+                f"per model evaluation; --binning 1 fits every pixel, slower)")
+    if binning > 1:
+        capture = binned(capture, binning)
     say(f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values"
-        f"{f' ({args.binning} x {args.binning} px each)' if args.binning > 1 else ''}, "
+        f"{f' ({binning} x {binning} px each)' if binning > 1 else ''}, "
         f"{int(capture.usable.sum())} usable ({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot)")
     if args.measurement == "center" and capture.psf_sigma_px > 0.0:
         raise _CliError(f"--measurement center has no PSF, but capture.json gives optics.psf_sigma_px = "
@@ -494,6 +515,20 @@ def _fit(args) -> int:
     for verdict in analysis.verdicts:
         print(f"  note: {verdict.message}")
     return 0
+
+
+def _binning_argument(text) -> int | None:
+    """``--binning``: "auto" (None) or 1 or an even whole number of pixels."""
+    if str(text).strip() == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or (value != 1 and (value < 2 or value % 2)):
+        raise _CliError(f"--binning must be auto, 1 or an even number of pixels (whole 2 x 2 Bayer cells), "
+                        f"got {text} px")
+    return value
 
 
 def _pose_list(text: str) -> list[int]:

@@ -37,13 +37,13 @@ def _x64_enabled():
 # collection order. A long file collected last runs alone at the end, so the longest files (most of
 # their time is XLA compilation; measured on fresh clones) are collected first.
 LONGEST_FIRST = (
-    "tests/fit/test_realistic_recovery.py",
     "tests/render/test_shadows.py",
     "tests/cli/test_demo.py",
     "tests/fit/test_fit_capture.py",
     "tests/fit/test_robustness.py",
     "tests/render/test_gradients.py",
     "tests/render/test_hard_cases.py",
+    "tests/fit/test_realistic_recovery.py",
 )
 
 

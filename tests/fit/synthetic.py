@@ -10,10 +10,15 @@ per test process.
 from __future__ import annotations
 
 import copy
+import dataclasses
 
-from data_synth.capture import prepare, write_capture
+import jax.numpy as jnp
+import numpy as np
+
+from data_synth.capture import illumination_map, pose_electron_rate, prepare, prnu_gain, write_capture
 from data_synth.plan import plan_from_dict
-from shadowfit.scene_file import scene_from_dict
+from render.bayer import cfa_channels
+from formats.scene_file import scene_from_dict
 
 NX, NY = 96, 64  # px
 PITCH = 4.8e-6  # m
@@ -41,3 +46,26 @@ def write(directory, seed=0, scene=None, plan=None):
     built, _ = scene_from_dict(scene_dict)
     setup = prepare(built, plan_from_dict(plan_dict))
     return write_capture(directory, setup, seed=seed, plan_data=plan_dict, force=True)
+
+
+def noise_free(capture, seed=0, scene=None, plan=None):
+    """The loaded ``capture`` (written by :func:`write` with these arguments) with every unclipped value
+    replaced by its expected black-subtracted DN: the same rendering (the same jittered samples, PSF
+    and PRNU map as the seed's frames) without shot, read or quantisation noise, and without dark
+    signal (the loader masks the hot pixels and subtracts the dark level). Fitting it measures the
+    fit's systematic error against the synthesis path alone (an Asimov data set)."""
+    built, _ = scene_from_dict(copy.deepcopy(SCENE if scene is None else scene))
+    setup = prepare(built, plan_from_dict(copy.deepcopy(PLAN if plan is None else plan)))
+    nx, ny = setup.camera.resolution
+    channel = jnp.asarray(cfa_channels(setup.plan.sensor.cfa_pattern, (ny, nx)))
+    illumination, _ = illumination_map(setup)
+    gain = prnu_gain(setup, seed)
+    gain_e_per_dn = float(setup.plan.sensor.gain_e_per_dn)
+    rates = {}
+    expected = []
+    for frame in setup.frames:
+        if frame.pose not in rates:
+            rate, _ = pose_electron_rate(setup, frame.pose, seed, channel, illumination)
+            rates[frame.pose] = rate * (1.0 if gain is None else gain)
+        expected.append(rates[frame.pose] * frame.exposure_time_s / gain_e_per_dn)
+    return dataclasses.replace(capture, signal=np.where(capture.clipped, capture.signal, np.stack(expected)))

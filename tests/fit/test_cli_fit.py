@@ -101,7 +101,7 @@ def test_fit_of_chosen_poses(capture_dir, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("option, value, message", [
-    ("--binning", 3, "--binning must be 1 or an even number of pixels (whole 2 x 2 Bayer cells), got 3 px"),
+    ("--binning", 3, "--binning must be auto, 1 or an even number of pixels (whole 2 x 2 Bayer cells), got 3 px"),
     ("--starts", 0, "--starts must be >= 1, got 0"),
 ])
 def test_bad_fit_options_are_refused(capture_dir, tmp_path, capsys, option, value, message):

@@ -99,3 +99,25 @@ def test_a_non_lambertian_receiver_gets_the_mismatch_verdict_and_inflated_errors
                                    exact.standard_errors[name] * np.sqrt(exact.reduced_chi2), rtol=1e-6)
     assert exact.model_mismatch["errors_scaled_by"] == 1.0
     assert verdict["message"].startswith("MODEL MISMATCH")
+
+
+def test_a_point_model_that_explains_too_little_is_rejected_not_fatal(clean, monkeypatch):
+    """Model selection fits the point model beside the area model; where the point model leaves
+    more than half of the values beyond 20 sigma (the default capture: a 0.5 m light 1 m above the
+    receiver, near field), its OutlierError rejects that model instead of ending the analysis."""
+    from fit import analysis
+
+    capture, area = clean
+    real = analysis.fit_capture
+
+    def fitted(capture, free, *args, **kwargs):
+        if "intensity" in free:
+            raise OutlierError("900 of 1000 values lie beyond 20 sigma of the best fit")
+        return real(capture, free, *args, **kwargs)
+
+    monkeypatch.setattr(analysis, "fit_capture", fitted)
+    chosen = analysis.analyse(capture, FREE)
+    assert chosen.model == "area" and "point model leaves more than half" in chosen.reason
+    np.testing.assert_allclose(chosen.result.theta, area.theta, rtol=1e-12)
+    rejected = chosen.selection[-1]
+    assert rejected["model"] == "point" and rejected["bic"] is None and rejected["k"] == 2 and rejected["rejected"]
