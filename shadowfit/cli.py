@@ -8,6 +8,7 @@ results; it holds no physics. Every user error becomes one line
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -144,7 +145,12 @@ FIT_EPILOG = """\
 Free parameters: radiance [W/(m^2 sr)], size [m] (rect), radius [m] (disk),
 albedo [1], position [m] (the light's centre), intensity [W/sr] (point model).
 Exit status: 0 on success (also when a fit did not converge: RESULT.json says
-so), 2 on bad input (one line on stderr, nothing written).
+so), 2 on bad input or when memory runs out (one line on stderr, nothing
+written).
+Compiled programs are cached in ~/.cache/shadowfit/jax ($XDG_CACHE_HOME),
+so a later fit of the same structure skips most compilation; set
+SHADOWFIT_JAX_CACHE=DIR to move the cache or =off to disable it, and delete
+the directory to clear it.
 """
 
 
@@ -341,6 +347,35 @@ def _add_demo(commands) -> None:
     demo.set_defaults(handler=_demo)
 
 
+CACHE_ENVIRONMENT = "SHADOWFIT_JAX_CACHE"  # a directory, or "off"
+CACHE_MIN_COMPILE_S = 1.0  # [s]: programs that compile faster than this are not cached
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where the command line keeps JAX's persistent compilation cache: ``$SHADOWFIT_JAX_CACHE``
+    if set ("off" or empty: no cache), else ``$XDG_CACHE_HOME/shadowfit/jax`` (default
+    ``~/.cache/shadowfit/jax``). Never inside a capture or output directory; deleting it only
+    costs the next run its compilation."""
+    value = os.environ.get(CACHE_ENVIRONMENT)
+    if value is not None:
+        return None if value.strip().lower() in ("", "off", "none", "0") else Path(value).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "shadowfit" / "jax"
+
+
+def use_compilation_cache() -> None:
+    """Turn on JAX's persistent compilation cache (:func:`compilation_cache_dir`) unless the process
+    has chosen one already (a test session, a script): the key is the program, the compile options
+    and the jax/jaxlib versions, so a hit cannot change a result, only skip a compilation."""
+    if jax.config.read("jax_compilation_cache_dir"):
+        return
+    directory = compilation_cache_dir()
+    if directory is None:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+
+
 def main(argv=None) -> int:
     """Run the ``shadowfit`` command line.
 
@@ -351,6 +386,7 @@ def main(argv=None) -> int:
         Exit status: 0 on success (and for ``--help``), 2 on bad input.
     """
     jax.config.update("jax_enable_x64", True)  # the CLI computes in float64 unless --dtype says otherwise
+    use_compilation_cache()
     try:
         argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
         args = build_parser().parse_args(argv)
@@ -568,7 +604,9 @@ def _laws(args) -> int:
     print(f"{PROG}: wrote {output}")
     checks = ([document["inverse_square"]] if document["inverse_square"] else []) + document["cosine"]
     for check in checks:
-        print(f"  {'VIOLATION: ' if check['violation'] else ''}{check['verdict']}")
+        prefix = ("VIOLATION: " if check["violation"] else
+                  "INCONCLUSIVE: " if check.get("outcome") == "inconclusive" else "")
+        print(f"  {prefix}{check['verdict']}")
     return 0
 
 

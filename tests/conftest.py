@@ -23,6 +23,7 @@ jax.config.update("jax_enable_x64", True)
 JAX_CACHE = Path(os.environ.get("SHADOWFIT_TEST_JAX_CACHE", Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"))
 jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+os.environ.setdefault("SHADOWFIT_JAX_CACHE", str(JAX_CACHE))  # a shadowfit subprocess uses it too, not ~/.cache
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -228,3 +228,35 @@ def test_frames_the_model_cannot_explain_are_refused_in_one_line(capture_dir, tm
     lines = [line for line in err.splitlines() if line.startswith("shadowfit: error:")]
     assert len(lines) == 1 and "the model does not describe these frames" in lines[0], err
     assert not result.exists() and not result.with_suffix(".npz").exists()
+
+
+@pytest.mark.parametrize("failure", ["host", "accelerator"])
+def test_running_out_of_memory_is_one_line_and_writes_nothing(capture_dir, tmp_path, capsys, monkeypatch, failure):
+    import jax
+
+    import fit.analysis
+
+    def exhausted(*args, **kwargs):
+        if failure == "host":
+            raise MemoryError()
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 9.1GiB")
+
+    monkeypatch.setattr(fit.analysis, "fit_capture", exhausted)
+    line = _refused(capsys, tmp_path, capture_dir)
+    assert line.startswith("shadowfit: error: out of memory") and "--binning" in line and "--poses" in line
+
+
+def test_the_compilation_cache_lives_outside_the_capture_and_can_be_moved_or_turned_off(monkeypatch, tmp_path):
+    from shadowfit import cli
+
+    monkeypatch.delenv(cli.CACHE_ENVIRONMENT, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.compilation_cache_dir() == tmp_path / "xdg" / "shadowfit" / "jax"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cli.compilation_cache_dir() == tmp_path / "home" / ".cache" / "shadowfit" / "jax"
+    monkeypatch.setenv(cli.CACHE_ENVIRONMENT, str(tmp_path / "mine"))
+    assert cli.compilation_cache_dir() == tmp_path / "mine"
+    for off in ("off", "", "none"):
+        monkeypatch.setenv(cli.CACHE_ENVIRONMENT, off)
+        assert cli.compilation_cache_dir() is None

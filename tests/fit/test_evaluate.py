@@ -1,0 +1,101 @@
+"""The pose-by-pose normal equations (fit/evaluate.py) against the materialized Jacobian and finite differences.
+
+A 32 x 24 px capture with a light-distance series (3 poses, 2 to 3 frames each), an occluder and
+a reference patch: PoseByPose's residuals, J^T J and J^T r must equal those of the whole-program
+residual function and its jacfwd Jacobian (WholeProgram, jaxopt's path), and J^T r must match
+float64 central finite differences of the residuals (independent of any derivative code).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fit import load_capture, model
+from fit.evaluate import PoseByPose, gauss_newton_step, spectrum
+from fit.fitter import least_squares, measurement_of, observations, scenes_from_capture
+from tests.fit.synthetic import PLAN, SCENE, write
+
+FREE = ("radiance", "size", "albedo", "position")
+
+
+@pytest.fixture(scope="module")
+def problems(tmp_path_factory):
+    scene = copy.deepcopy(SCENE)
+    scene["occluders"] = [{"type": "quad", "center": [0.3, 0.1, 0.25], "normal": [0.0, 0.0, 1.0],
+                           "u_axis": [1.0, 0.0, 0.0], "size": [0.25, 0.25]}]
+    plan = copy.deepcopy(PLAN)
+    plan["camera"].update(sensor_size_m=[32 * 14.4e-6, 24 * 14.4e-6], resolution=[32, 24])
+    plan["exposures_s"] = [0.0001, 0.0003]
+    plan["fiducials_st_m"] = [[-0.4, -0.3], [0.4, -0.3], [0.1, 0.5], [-0.4, 0.5]]  # clear of the occluder
+    plan["series"] = {"light_distance": {"offsets_m": [0.5, 1.0], "exposures_s": [0.0002, 0.0004, 0.0008]}}
+    capture = load_capture(write(tmp_path_factory.mktemp("series") / "capture", seed=1, scene=scene, plan=plan))
+    scenes = scenes_from_capture(capture)
+    layout = model.layout_for(FREE, scenes[0])
+    measurement = measurement_of(capture)
+    data = observations(capture, scenes, measurement)
+    by_pose, _ = least_squares(layout, capture, scenes, data, measurement, "lm")
+    whole, _ = least_squares(layout, capture, scenes, data, measurement, "jaxopt-lm")
+    theta = np.concatenate([np.log([95.0]), np.log([0.45, 0.55]), [1.2], [0.01, -0.02, 1.03]])
+    return capture, by_pose, whole, theta
+
+
+def test_the_capture_has_several_poses_and_frames_per_pose(problems):
+    capture, by_pose, _, _ = problems
+    assert isinstance(by_pose, PoseByPose)
+    poses, counts = np.unique(capture.pose, return_counts=True)
+    assert len(poses) == 3 and counts.max() > 1
+
+
+def test_normal_equations_equal_the_materialized_jacobians(problems):
+    _, by_pose, whole, theta = problems
+    normal, gradient, residuals = by_pose.normal_equations(theta)
+    reference_normal, reference_gradient, reference_residuals = whole.normal_equations(theta)
+    np.testing.assert_allclose(residuals, reference_residuals, rtol=0, atol=1e-10 * np.abs(reference_residuals).max())
+    np.testing.assert_allclose(normal, reference_normal, rtol=1e-10, atol=1e-12 * np.abs(reference_normal).max())
+    np.testing.assert_allclose(gradient, reference_gradient, rtol=1e-9, atol=1e-11 * np.abs(reference_gradient).max())
+    # the primal-only program and the tangent program round alike to a few ulps
+    np.testing.assert_allclose(by_pose.residuals(theta), residuals, rtol=0, atol=1e-12 * np.abs(residuals).max())
+    np.testing.assert_allclose(by_pose.predicted(theta), whole.predicted(theta), rtol=1e-12, atol=1e-9)
+
+
+def test_the_gradient_matches_float64_finite_differences(problems):
+    _, by_pose, _, theta = problems
+    _, gradient, residuals = by_pose.normal_equations(theta)
+    columns = []
+    for k in range(len(theta)):
+        step = np.zeros(len(theta))
+        step[k] = 1e-6 * max(1.0, abs(theta[k]))
+        columns.append((by_pose.residuals(theta + step) - by_pose.residuals(theta - step)) / (2 * step[k]))
+    jacobian = np.stack(columns, axis=1)
+    np.testing.assert_allclose(gradient, jacobian.T @ residuals, rtol=1e-5, atol=1e-6 * np.abs(gradient).max())
+
+
+def test_spectrum_and_gauss_newton_step_agree_with_the_jacobian(problems):
+    _, _, whole, theta = problems
+    residual_fun, jacobian_fun = whole.residual_fun, whole.jacobian_fun
+    jacobian = np.asarray(jacobian_fun(jnp.asarray(theta), *whole.data))
+    residuals = np.asarray(residual_fun(jnp.asarray(theta), *whole.data))
+    singular, vt = spectrum(jacobian.T @ jacobian)
+    _, reference_singular, reference_vt = np.linalg.svd(jacobian, full_matrices=False)
+    np.testing.assert_allclose(singular, reference_singular, rtol=1e-6)
+    np.testing.assert_allclose(np.abs(vt @ reference_vt.T), np.eye(len(theta)), atol=1e-5)
+    step = gauss_newton_step(jacobian.T @ jacobian, jacobian.T @ residuals)
+    reference_step, *_ = np.linalg.lstsq(jacobian, residuals, rcond=None)
+    np.testing.assert_allclose(step, reference_step, rtol=1e-7, atol=1e-12)
+
+
+def test_a_float32_model_gives_the_float64_normal_equations_to_float32_rounding(problems):
+    capture, by_pose, _, theta = problems
+    scenes = scenes_from_capture(capture)
+    layout = model.layout_for(FREE, scenes[0])
+    measurement = measurement_of(capture)
+    data = observations(capture, scenes, measurement)
+    single, _ = least_squares(layout, capture, scenes, data, measurement, "lm", dtype=jnp.float32)
+    normal, gradient, _ = single.normal_equations(theta)
+    reference_normal, reference_gradient, _ = by_pose.normal_equations(theta)
+    np.testing.assert_allclose(normal, reference_normal, rtol=2e-3, atol=2e-4 * np.abs(reference_normal).max())
+    np.testing.assert_allclose(gradient, reference_gradient, rtol=2e-2, atol=2e-3 * np.abs(reference_gradient).max())
