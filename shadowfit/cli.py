@@ -367,7 +367,7 @@ def use_compilation_cache() -> None:
     """Turn on JAX's persistent compilation cache (:func:`compilation_cache_dir`) unless the process
     has chosen one already (a test session, a script): the key is the program, the compile options
     and the jax/jaxlib versions, so a hit cannot change a result, only skip a compilation."""
-    if jax.config.read("jax_compilation_cache_dir"):
+    if jax.config.jax_compilation_cache_dir:
         return
     directory = compilation_cache_dir()
     if directory is None:
