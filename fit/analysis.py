@@ -67,7 +67,8 @@ def _row(name, result: FitResult) -> dict:
 
 
 def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool = True, progress=None,
-            noise_known: bool = True, noise_known_exactly: bool = False, **fit_options) -> Analysis:
+            noise_known: bool = True, noise_known_exactly: bool = False, pose_progress=None,
+            **fit_options) -> Analysis:
     """Fit a capture, name what it cannot determine, fit what it can, and choose the model.
 
     Args:
@@ -76,11 +77,13 @@ def analyse(capture: Capture, free=None, solver: str = "lm", select_model: bool 
         solver: "lm" (the direct Levenberg-Marquardt), "jaxopt-lm", "gn" or "lbfgsb" (:mod:`fit.solvers`).
         select_model: also fit the point model where the size is free.
         progress: optional callable(message) for progress lines (also each solver iteration's).
+        pose_progress: optional callable(done, total) after each pose of a model evaluation.
         noise_known, noise_known_exactly: see :func:`fit.fitter.fit_capture`.
         fit_options: passed to every :func:`fit.fitter.fit_capture` (starts, seed, dtype, max_iterations).
     """
     say = progress or (lambda message: None)
-    noise = {"noise_known": noise_known, "noise_known_exactly": noise_known_exactly, "progress": progress}
+    noise = {"noise_known": noise_known, "noise_known_exactly": noise_known_exactly, "progress": progress,
+             "pose_progress": pose_progress}
     scenes = scenes_from_capture(capture)
     free = tuple(default_free(scenes[0]) if free is None else free)
     say(f"fitting {', '.join(free)} ({solver}; the first fit of a structure includes compilation)")

@@ -15,43 +15,77 @@ vectors over its values:
     J^T r = -sum_p dL_p^T U_p,               U_pn = sum_{f in p} a_fn r_fn.
 
 So one pose's radiance and its P tangents are rendered once per evaluation
-(whatever its frame count), by one compiled program shared by every pose (the
-poses' scenes are its arguments), and memory holds one pose's (N, P) tangents,
-not the (F N, P) Jacobian. The contraction runs in float64 in NumPy, also for a
-float32 model.
+(whatever its frame count), and only for the values some frame of it weights,
+and memory holds one pose's (N, P) tangents, not the (F N, P) Jacobian. The
+rendering runs in chunks of CHUNK values through one compiled program per fit
+structure, shared by every pose (the poses' scenes are its arguments), every
+chunk and every capture size or binning: a capture of another shape compiles
+nothing new. The contraction runs in float64 in NumPy, also for a float32 model.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from fit import model
+from render import psf
 
+CHUNK = 2048  # values per call of a compiled chunk program: every capture size runs the same programs
+CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of this resolution (see canonical_view)
 _PROGRAMS: dict = {}
 
 
-def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Measurement):
-    """(radiance, tangents), jitted, of one pose: ``radiance(theta, scene, base_center, camera, view)``
-    -> L (N,) and ``tangents(...)`` -> (L (N,), dL/dtheta (N, P)); compiled once per structure (the
-    free parameters, the pixel mapping, the measurement model), shared by every pose and capture of it."""
-    key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
-           mapping, measurement)
-    if key not in _PROGRAMS:
-        def radiance(theta, scene, base_center, camera, view):
-            theta = theta.astype(view.x.dtype)  # the solver's float64 theta in a float32 model
-            fitted = model.apply(theta, layout, scene, base_center)
-            return model.seen_radiance(fitted, camera, view, 0, mapping, measurement)
+def canonical_view(camera, homography=None):
+    """(camera', (dx, dy), homography'): the same rays from a camera of resolution
+    CANONICAL_RESOLUTION^2, whose pixel (x + dx, y + dy) is the given camera's pixel (x, y).
 
-        def tangents(theta, scene, base_center, camera, view):
-            theta = theta.astype(view.x.dtype)
+    A pinhole camera's resolution is static in its pytree (a compiled program is specialised to
+    it), while its rays depend only on (x - c_x) / f_x with f_x = f n_x / w and c_x = (n_x - 1) / 2.
+    Widening the sensor with the resolution (w' = w R / n_x) keeps f_x, and the principal point
+    moves by d_x = (R - n_x) / 2: a translation, exact in floating point for the half-integer
+    shifts. Footprints keep their width in pixels. A fiducial homography (pixel -> receiver) is
+    composed with the inverse shift. A camera wider than R is returned as it is.
+    """
+    nx, ny = camera.resolution
+    if max(nx, ny) > CANONICAL_RESOLUTION:
+        return camera, (0.0, 0.0), homography
+    r = CANONICAL_RESOLUTION
+    sensor = camera.sensor_size * jnp.asarray([r / nx, r / ny], camera.sensor_size.dtype)
+    wide = dataclasses.replace(camera, sensor_size=sensor, resolution=(r, r))
+    shift = (0.5 * (r - nx), 0.5 * (r - ny))
+    if homography is not None:
+        back = jnp.asarray([[1.0, 0.0, -shift[0]], [0.0, 1.0, -shift[1]], [0.0, 0.0, 1.0]], homography.dtype)
+        homography = homography @ back
+    return wide, shift, homography
+
+
+def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Measurement):
+    """(radiance, tangents), jitted, of one chunk of CHUNK values of one pose:
+    ``radiance(theta, scene, base_center, camera, x, y, st, homography, width_px)`` -> L (CHUNK,) and
+    ``tangents(...)`` -> (L, dL/dtheta (CHUNK, P)), before any PSF. Compiled once per structure (the
+    free parameters, the pixel mapping, the measurement kind and node order; and the scene's pytree
+    structure, its dtype), shared by every pose, every chunk and every capture size and binning."""
+    key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
+           mapping, measurement.kind, measurement.order)
+    if key not in _PROGRAMS:
+        def radiance(theta, scene, base_center, camera, x, y, st, homography, width_px):
+            theta = theta.astype(x.dtype)  # the solver's float64 theta in a float32 model
+            fitted = model.apply(theta, layout, scene, base_center)
+            return model.value_radiance(fitted, camera, x, y, st, homography, mapping, measurement.kind,
+                                        measurement.order, width_px)
+
+        def tangents(theta, scene, base_center, camera, x, y, st, homography, width_px):
+            theta = theta.astype(x.dtype)
             basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
 
             def along(direction):
-                return jax.jvp(lambda t: radiance(t, scene, base_center, camera, view), (theta,), (direction,))
+                return jax.jvp(lambda t: radiance(t, scene, base_center, camera, x, y, st, homography, width_px),
+                               (theta,), (direction,))
 
             # the primal does not depend on the direction: vmap leaves it unbatched (computed once)
             value, derivative = jax.vmap(along, out_axes=(None, 1))(basis)
@@ -61,22 +95,44 @@ def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Mea
     return _PROGRAMS[key]
 
 
-def pose_view(data: model.Observations, pose: int) -> model.Observations:
-    """The part of the observations one pose's rendering needs, as pose 0 of a one-pose Observations
-    (coordinates, responses, its receiver (s, t) or homography; no signal or weights)."""
-    empty = jnp.zeros((0,), data.x.dtype)
-    st = data.receiver_st
-    homographies = data.homographies
-    return dataclasses.replace(
-        data, signal=empty, weight=empty, exposure=empty,
-        receiver_st=st[pose:pose + 1] if st is not None and st.ndim == 3 else st,
-        homographies=homographies[pose:pose + 1] if homographies is not None and homographies.ndim == 3
-        else homographies)
+@functools.partial(jax.jit, static_argnames=("margin",))
+def _blurred(image, sigma_px, margin: int):
+    """The PSF of :func:`render.psf.gaussian_psf` on one padded image (H, W) -> (ny, nx) flattened."""
+    return psf.gaussian_psf(image, sigma_px, margin).reshape(-1)
+
+
+def by_chunks(function, count: int, per_value: tuple, chunk: int = CHUNK):
+    """Concatenated outputs of ``function(*per_value_chunk)`` over fixed-size chunks of ``count``
+    values; each array of ``per_value`` has the values on axis 0 and is padded with its last value,
+    so that the compiled function sees one shape whatever the count. Outputs: arrays or tuples of
+    arrays with the values on axis 0 (NumPy, cut to ``count``)."""
+    if count == 0:
+        empty = function(*[np.repeat(a[:1] if len(a) else np.zeros((1,) + a.shape[1:], a.dtype), chunk, axis=0)
+                           for a in per_value])
+        if isinstance(empty, tuple):
+            return tuple(np.asarray(e)[:0] for e in empty)
+        return np.asarray(empty)[:0]
+    outputs = []
+    for start in range(0, count, chunk):
+        stop = min(start + chunk, count)
+        pieces = []
+        for array in per_value:
+            piece = array[start:stop]
+            if stop - start < chunk:
+                piece = np.concatenate([piece, np.repeat(piece[-1:], chunk - (stop - start), axis=0)])
+            pieces.append(piece)
+        outputs.append(function(*pieces))
+    if isinstance(outputs[0], tuple):
+        return tuple(np.concatenate([np.asarray(o[k]) for o in outputs])[:count] for k in range(len(outputs[0])))
+    return np.concatenate([np.asarray(o) for o in outputs])[:count]
 
 
 @dataclasses.dataclass
 class PoseByPose:
-    """The whitened least-squares problem of a fit, evaluated pose by pose (see the module docstring).
+    """The whitened least-squares problem of a fit, evaluated pose by pose in fixed-size chunks (see
+    the module docstring). A residual or normal-equation evaluation renders only the values some
+    frame of the pose weights (all of them, and the PSF's margin, where a PSF blurs them);
+    :meth:`predicted` renders every value.
 
     Attributes:
         layout, mapping, measurement: the fit's structure.
@@ -99,14 +155,26 @@ class PoseByPose:
 
     def __post_init__(self):
         self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
+        self._camera, self._shift, _ = canonical_view(self.camera)
         self._poses = sorted(set(self.frame_pose))
-        self._views = {p: pose_view(self.data, p) for p in self._poses}
         self._frames = {p: [f for f, q in enumerate(self.frame_pose) if q == p] for p in self._poses}
+        self._dtype = self.data.x.dtype
         response = np.asarray(self.data.response, np.float64) / float(self.sensor.gain)
         exposure = np.asarray(self.data.exposure, np.float64)
         self._weight = np.asarray(self.data.weight, np.float64)
         self._scale = self._weight * response[None, :] * exposure[:, None]  # a_fn [1 / (W m^-2 sr^-1)]
         self._whitened_signal = self._weight * np.asarray(self.data.signal, np.float64)  # b_fn
+        self._psf = self.measurement.kind == "footprint" and self.measurement.psf_sigma_px > 0.0
+        x, y = np.asarray(self.data.x), np.asarray(self.data.y)
+        self._count = x.size
+        if self._psf:
+            self._coordinates = (np.asarray(self.data.psf_x), np.asarray(self.data.psf_y))
+        else:
+            self._coordinates = (x, y)
+        # the values each pose's residuals need: those a frame of the pose weights (with a PSF, all)
+        self._rendered = {p: (np.arange(self._coordinates[0].size) if self._psf
+                              else np.flatnonzero((self._weight[self._frames[p]] > 0).any(axis=0)))
+                          for p in self._poses}
 
     @property
     def size(self) -> int:
@@ -121,12 +189,61 @@ class PoseByPose:
         data = dataclasses.replace(self.data, weight=jnp.asarray(weight, self.data.weight.dtype))
         return dataclasses.replace(self, data=data)
 
-    def radiance(self, theta) -> dict:
-        """pose -> L (N,) [W/(m^2 sr)], float64."""
+    def _inputs(self, p: int, index) -> tuple:
+        """Per-value inputs (x, y, receiver (s, t)) of the values ``index`` of pose p, in the model dtype."""
+        x, y = self._coordinates
+        x, y = x + self._shift[0], y + self._shift[1]
+        st = self.data.receiver_st
+        if self.mapping == "fiducials" and self.measurement.kind == "center":
+            st = np.asarray(st[p])[index]
+        else:
+            st = np.zeros((index.size, 2))
+        return (x[index].astype(self._dtype), y[index].astype(self._dtype), st.astype(self._dtype))
+
+    def _pose_call(self, program, theta, p: int, index):
+        homography = (canonical_view(self.camera, self.data.homographies[p])[2]
+                      if self.mapping == "fiducials" and self.measurement.kind == "footprint"
+                      else jnp.eye(3, dtype=self._dtype))
+        width = jnp.asarray(self.measurement.width_px, self._dtype)
+        theta = jnp.asarray(theta)
+
+        def call(x, y, st):
+            return program(theta, self.scenes[p], self.base_center, self._camera, jnp.asarray(x), jnp.asarray(y),
+                           jnp.asarray(st), homography, width)
+
+        return by_chunks(call, index.size, self._inputs(p, index))
+
+    def _seen(self, theta, p: int, everything: bool, tangents: bool):
+        """(L (N,), dL (N, P) or None) of pose p, float64: the PSF applied; values not rendered are 0."""
+        index = np.arange(self._coordinates[0].size) if everything or self._psf else self._rendered[p]
+        out = self._pose_call(self._tangents if tangents else self._radiance, theta, p, index)
+        value, derivative = out if tangents else (out, None)
+        if self._psf:
+            margin = model.psf_radius_px(self.measurement.psf_sigma_px)
+            ny, nx = self.measurement.grid
+            shape = (ny + 2 * margin, nx + 2 * margin)
+            sigma = self.measurement.psf_sigma_px
+
+            def blur(image):
+                return np.asarray(_blurred(jnp.asarray(image.reshape(shape)), sigma, margin), np.float64)
+
+            value = blur(value)
+            if derivative is not None:
+                derivative = np.stack([blur(derivative[:, k]) for k in range(derivative.shape[1])], axis=1)
+            return value, derivative
+        full = np.zeros(self._count)
+        full[index] = value
+        if derivative is None:
+            return full, None
+        full_derivative = np.zeros((self._count, derivative.shape[1]))
+        full_derivative[index] = derivative
+        return full, full_derivative
+
+    def radiance(self, theta, everything: bool = True) -> dict:
+        """pose -> L (N,) [W/(m^2 sr)], float64 (``everything=False``: only the weighted values, 0 elsewhere)."""
         out = {}
         for k, p in enumerate(self._poses):
-            out[p] = np.asarray(self._radiance(jnp.asarray(theta), self.scenes[p], self.base_center, self.camera,
-                                               self._views[p]), np.float64)
+            out[p] = self._seen(theta, p, everything, tangents=False)[0]
             self._report(k)
         return out
 
@@ -139,10 +256,9 @@ class PoseByPose:
 
     def residuals(self, theta) -> np.ndarray:
         """Whitened residuals (measured - predicted) / sigma, masked values 0, flattened (F N,), float64."""
-        return self._residuals(self.radiance(theta)).ravel()
-
-    def _residuals(self, seen: dict) -> np.ndarray:
-        return np.stack([self._whitened_signal[f] - self._scale[f] * seen[p] for f, p in enumerate(self.frame_pose)])
+        seen = self.radiance(theta, everything=False)
+        return np.stack([self._whitened_signal[f] - self._scale[f] * seen[p]
+                         for f, p in enumerate(self.frame_pose)]).ravel()
 
     def normal_equations(self, theta):
         """(J^T J (P, P), J^T r (P,), residuals (F N,)) at theta, float64; J = d residuals / d theta."""
@@ -150,10 +266,7 @@ class PoseByPose:
         gradient = np.zeros(self.size)
         residuals = np.empty(self._weight.shape)
         for k, p in enumerate(self._poses):
-            value, derivative = self._tangents(jnp.asarray(theta), self.scenes[p], self.base_center, self.camera,
-                                               self._views[p])
-            value = np.asarray(value, np.float64)
-            derivative = np.asarray(derivative, np.float64)
+            value, derivative = self._seen(theta, p, everything=False, tangents=True)
             frames = self._frames[p]
             scale = self._scale[frames]
             residuals[frames] = self._whitened_signal[frames] - scale * value

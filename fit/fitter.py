@@ -145,10 +145,12 @@ def footprint_valid(capture: Capture, scenes, measurement: model.Measurement) ->
     out = []
     homographies = capture.homographies
     for p, scene in enumerate(scenes):
-        homography = None if homographies is None else jnp.asarray(homographies[p])
-        valid = np.asarray(_validity(scene, capture.camera, jnp.asarray(capture.x_px).ravel(),
-                                     jnp.asarray(capture.y_px).ravel(), measurement.width_px, measurement.order,
-                                     homography)).reshape(shape)
+        camera, (dx, dy), homography = evaluate.canonical_view(
+            capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
+        valid = evaluate.by_chunks(
+            lambda x, y: _validity(scene, camera, jnp.asarray(x), jnp.asarray(y), measurement.width_px,
+                                   measurement.order, homography),
+            capture.x_px.size, (capture.x_px.ravel() + dx, capture.y_px.ravel() + dy)).reshape(shape)
         if measurement.psf_sigma_px > 0.0:
             radius = model.psf_radius_px(measurement.psf_sigma_px)
             valid = ~ndimage.binary_dilation(~valid, structure=np.ones((3, 3), bool), iterations=radius)
@@ -326,7 +328,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
                 max_iterations: int = MAX_ITERATIONS, albedo: float | None = None,
                 noise_known: bool = True, starts: int = 1, seed: int = 0,
                 dtype=jnp.float64, noise_known_exactly: bool = False,
-                measurement: str = "footprint", progress=None) -> FitResult:
+                measurement: str = "footprint", progress=None, pose_progress=None) -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -354,6 +356,8 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         dtype: float dtype of the model evaluation (jnp.float64 or
             jnp.float32); the solver's bookkeeping stays float64.
         progress: optional callable(message): a line per solver iteration (the direct LM's).
+        pose_progress: optional callable(done, total) after each pose of every model evaluation
+            (the direct LM's; e.g. a transient :class:`shadowfit.progress.ProgressBar`).
 
     After the first solve, values beyond ``fit.outliers.OUTLIER_SIGMA`` of
     the prediction are left out and the fit repeated until that set is
@@ -379,7 +383,8 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     valid = footprint_valid(capture, scenes, measured_by)
     data = observations(capture, scenes, measured_by, valid)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
-    problem, compiled = least_squares(layout, capture, scenes, data, measured_by, solver, max_iterations, dtype)
+    problem, compiled = least_squares(layout, capture, scenes, data, measured_by, solver, max_iterations, dtype,
+                                      pose_progress)
     theta0 = initial_theta(layout, scenes, problem)
     for name, value in (start or {}).items():
         theta0[layout.slices[name]] = model.to_theta(name, value)
@@ -441,9 +446,11 @@ def kink_free(capture: Capture, scenes, measurement: model.Measurement) -> np.nd
     homographies = capture.homographies
     per_pose = []
     for p, scene in enumerate(scenes):
-        homography = None if homographies is None else jnp.asarray(homographies[p])
-        kinks = np.asarray(_kinks(scene, capture.camera, jnp.asarray(capture.x_px).ravel(),
-                                  jnp.asarray(capture.y_px).ravel(), measurement.width_px, homography)).reshape(shape)
+        camera, (dx, dy), homography = evaluate.canonical_view(
+            capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
+        kinks = evaluate.by_chunks(
+            lambda x, y: _kinks(scene, camera, jnp.asarray(x), jnp.asarray(y), measurement.width_px, homography),
+            capture.x_px.size, (capture.x_px.ravel() + dx, capture.y_px.ravel() + dy)).reshape(shape)
         if measurement.psf_sigma_px > 0.0:
             kinks = ndimage.binary_dilation(kinks, structure=np.ones((3, 3), bool),
                                             iterations=int(np.ceil(2.0 * measurement.psf_sigma_px)))

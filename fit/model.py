@@ -297,32 +297,50 @@ def _chunked(function, x, y, chunk: int):
     return jax.lax.map(lambda xy: function(*xy), (xs, ys)).reshape(-1)[:count]
 
 
+def value_radiance(scene: Scene, camera, x, y, receiver_st, homography, mapping: str, kind: str, order: int,
+                   width_px):
+    """Radiance [W/(m^2 sr)] each value at (x, y) [px] sees in one pose, (N,), before any PSF.
+
+    Args:
+        receiver_st: with the fiducial mapping and the centre model, each value's receiver (s, t) [m],
+            (N, 2); else unused.
+        homography: with the fiducial mapping and the footprint model, the pose's pixel -> (s, t)
+            homography (3, 3); else unused.
+        mapping: "camera" or "fiducials"; kind: "footprint" or "center"; order: Gauss-Legendre
+            nodes per axis; width_px: the footprint's width [px] (may be traced).
+    """
+    if kind == "center":
+        if mapping == "camera":
+            return pixel_radiance(scene, camera, x, y)[0]
+        receiver = scene.receiver
+        points = receiver.origin + receiver_st[:, :1] * receiver.u_axis + receiver_st[:, 1:] * receiver.v_axis
+        return radiance(scene, points)
+    return footprint_radiance(scene, camera, x, y, width_px, order, None if mapping == "camera" else homography)[0]
+
+
 def seen_radiance(scene: Scene, camera, data: Observations, pose: int, mapping: str,
                   measurement: Measurement = Measurement()):
-    """Radiance [W/(m^2 sr)] each value sees in one pose, (N,).
+    """Radiance [W/(m^2 sr)] each value sees in one pose, (N,), with the measurement's PSF.
 
     "camera": the posed camera's rays (an occluder between the receiver and
     the camera hides it: 0). "fiducials": the receiver point mapped from the
     pixel by the pose's homography, L_out = rho / pi E there (the view is
     taken to be clear: mask pixels an occluder hides).
     """
+    st = data.receiver_st[pose] if mapping == "fiducials" and measurement.kind == "center" else None
+    homography = data.homographies[pose] if mapping == "fiducials" and measurement.kind == "footprint" else None
+
+    def values(x, y, st=st):
+        return value_radiance(scene, camera, x, y, st, homography, mapping, measurement.kind, measurement.order,
+                              measurement.width_px)
+
     if measurement.kind == "center":
-        if mapping == "camera":
-            return pixel_radiance(scene, camera, data.x, data.y)[0]
-        st = data.receiver_st[pose]
-        receiver = scene.receiver
-        points = receiver.origin + st[:, :1] * receiver.u_axis + st[:, 1:] * receiver.v_axis
-        return radiance(scene, points)
-    homography = None if mapping == "camera" else data.homographies[pose]
-
-    def footprint(x, y):
-        return footprint_radiance(scene, camera, x, y, measurement.width_px, measurement.order, homography)[0]
-
+        return values(data.x, data.y)
     if measurement.psf_sigma_px == 0.0:
-        return _chunked(footprint, data.x, data.y, measurement.chunk)
+        return _chunked(values, data.x, data.y, measurement.chunk)
     margin = psf_radius_px(measurement.psf_sigma_px)
     ny, nx = measurement.grid
-    image = _chunked(footprint, data.psf_x, data.psf_y, measurement.chunk).reshape(ny + 2 * margin, nx + 2 * margin)
+    image = _chunked(values, data.psf_x, data.psf_y, measurement.chunk).reshape(ny + 2 * margin, nx + 2 * margin)
     return psf.gaussian_psf(image, measurement.psf_sigma_px, margin).reshape(-1)
 
 

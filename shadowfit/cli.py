@@ -479,6 +479,7 @@ def _fit(args) -> int:
     """The ``fit`` subcommand."""
     from fit.analysis import analyse
     from fit.binning import AUTO_RENDERED_VALUES, auto_binning
+    from shadowfit.progress import ProgressBar
     from fit.capture_file import binned, load_capture, select_poses, with_scene
     from fit.model import UNITS
     from fit.outliers import OutlierError
@@ -522,8 +523,10 @@ def _fit(args) -> int:
     options = {"starts": args.starts, "seed": args.seed, "dtype": jnp.float32 if args.float32 else jnp.float64,
                "measurement": args.measurement}
     try:
+        poses = len(set(int(p) for p in capture.pose))
         analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say,
                            noise_known=not args.noise_unknown, noise_known_exactly=args.noise_known_exactly,
+                           pose_progress=ProgressBar(f"{PROG}: fit: poses", transient=True) if poses > 1 else None,
                            **options)
     except OutlierError as error:
         raise _CliError(str(error)) from None

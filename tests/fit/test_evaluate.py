@@ -99,3 +99,22 @@ def test_a_float32_model_gives_the_float64_normal_equations_to_float32_rounding(
     reference_normal, reference_gradient, _ = by_pose.normal_equations(theta)
     np.testing.assert_allclose(normal, reference_normal, rtol=2e-3, atol=2e-4 * np.abs(reference_normal).max())
     np.testing.assert_allclose(gradient, reference_gradient, rtol=2e-2, atol=2e-3 * np.abs(reference_gradient).max())
+
+
+def test_captures_of_other_sizes_and_binnings_reuse_the_compiled_chunk_programs(problems):
+    from fit.capture_file import binned
+    from fit.evaluate import programs
+
+    capture, by_pose, _, theta = problems
+    by_pose.residuals(theta)
+    by_pose.normal_equations(theta)
+    radiance, tangents = programs(by_pose.layout, by_pose.mapping, by_pose.measurement)
+    compiled = (radiance._cache_size(), tangents._cache_size())
+    small = binned(capture, 2)  # 16 x 12 values, 2 px footprints
+    scenes = scenes_from_capture(small)
+    measurement = measurement_of(small)
+    problem, _ = least_squares(by_pose.layout, small, scenes, observations(small, scenes, measurement), measurement)
+    assert problem.measurement != by_pose.measurement  # another footprint width ...
+    problem.residuals(theta)
+    problem.normal_equations(theta)
+    assert (radiance._cache_size(), tangents._cache_size()) == compiled  # ... and no new compilation
