@@ -40,7 +40,7 @@ CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of
 _PROGRAMS: dict = {}
 
 
-def canonical_view(camera, homography=None):
+def canonical_view(camera, homography=None, dtype=jnp.float64):
     """(camera', (dx, dy), homography'): the same rays from a camera of resolution
     CANONICAL_RESOLUTION^2, whose pixel (x + dx, y + dy) is the given camera's pixel (x, y).
 
@@ -49,10 +49,11 @@ def canonical_view(camera, homography=None):
     Widening the sensor with the resolution (w' = w R / n_x) keeps f_x, and the principal point
     moves by d_x = (R - n_x) / 2: a translation, exact in floating point for the half-integer
     shifts. Footprints keep their width in pixels. A fiducial homography (pixel -> receiver) is
-    composed with the inverse shift. A camera wider than R is returned as it is.
+    composed with the inverse shift. A camera wider than R is returned as it is, and so is every
+    camera of a float32 model: coordinates near R / 2 would carry float32's 5e-4 px spacing there.
     """
     nx, ny = camera.resolution
-    if max(nx, ny) > CANONICAL_RESOLUTION:
+    if max(nx, ny) > CANONICAL_RESOLUTION or jnp.dtype(dtype) != jnp.float64:
         return camera, (0.0, 0.0), homography
     r = CANONICAL_RESOLUTION
     sensor = camera.sensor_size * jnp.asarray([r / nx, r / ny], camera.sensor_size.dtype)
@@ -155,7 +156,7 @@ class PoseByPose:
 
     def __post_init__(self):
         self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
-        self._camera, self._shift, _ = canonical_view(self.camera)
+        self._camera, self._shift, _ = canonical_view(self.camera, dtype=self.data.x.dtype)
         self._poses = sorted(set(self.frame_pose))
         self._frames = {p: [f for f, q in enumerate(self.frame_pose) if q == p] for p in self._poses}
         self._dtype = self.data.x.dtype
@@ -201,7 +202,7 @@ class PoseByPose:
         return (x[index].astype(self._dtype), y[index].astype(self._dtype), st.astype(self._dtype))
 
     def _pose_call(self, program, theta, p: int, index):
-        homography = (canonical_view(self.camera, self.data.homographies[p])[2]
+        homography = (canonical_view(self.camera, self.data.homographies[p], self._dtype)[2]
                       if self.mapping == "fiducials" and self.measurement.kind == "footprint"
                       else jnp.eye(3, dtype=self._dtype))
         width = jnp.asarray(self.measurement.width_px, self._dtype)
