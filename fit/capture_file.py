@@ -571,15 +571,3 @@ def _illumination(directory, document, camera) -> np.ndarray:
     cos4 = optics.get("relative_illumination", "none") == "cos4"
     return np.asarray(relative_illumination(camera, x, y, cos4=cos4,
                                             flat_field=None if flat is None else jnp.asarray(flat)))
-
-
-def hot_pixels(signal, exposure_s, pose, clipped, sensor: Sensor, prnu_rms: float = 0.0) -> np.ndarray:
-    """Hot pixels found in the light frames alone: a constant dark offset
-    (:func:`fit.dark.intercept_hot`) or an excess over the same-channel
-    neighbours, rate-like or offset-like (:func:`fit.dark.neighbour_hot`).
-
-    Returns:
-        (ny, nx) bool.
-    """
-    return (dark_signal.intercept_hot(signal, exposure_s, pose, clipped, sensor)
-            | dark_signal.neighbour_hot(signal, exposure_s, clipped, sensor, prnu_rms))

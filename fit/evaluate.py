@@ -160,10 +160,13 @@ class PoseByPose:
         self._poses = sorted(set(self.frame_pose))
         self._frames = {p: [f for f, q in enumerate(self.frame_pose) if q == p] for p in self._poses}
         self._dtype = self.data.x.dtype
-        response = np.asarray(self.data.response, np.float64) / float(self.sensor.gain)
-        exposure = np.asarray(self.data.exposure, np.float64)
+        self._response = np.asarray(self.data.response, np.float64) / float(self.sensor.gain)  # c_n
+        self._exposure = np.asarray(self.data.exposure, np.float64)
         self._weight = np.asarray(self.data.weight, np.float64)
-        self._scale = self._weight * response[None, :] * exposure[:, None]  # a_fn [1 / (W m^-2 sr^-1)]
+        self._scale = self._weight * self._response[None, :] * self._exposure[:, None]  # a_fn [1 / (W m^-2 sr^-1)]
+        fiducial_footprints = self.mapping == "fiducials" and self.measurement.kind == "footprint"
+        self._homography = {p: (canonical_view(self.camera, self.data.homographies[p], self._dtype)[2]
+                                if fiducial_footprints else jnp.eye(3, dtype=self._dtype)) for p in self._poses}
         self._whitened_signal = self._weight * np.asarray(self.data.signal, np.float64)  # b_fn
         self._psf = self.measurement.kind == "footprint" and self.measurement.psf_sigma_px > 0.0
         x, y = np.asarray(self.data.x), np.asarray(self.data.y)
@@ -202,9 +205,7 @@ class PoseByPose:
         return (x[index].astype(self._dtype), y[index].astype(self._dtype), st.astype(self._dtype))
 
     def _pose_call(self, program, theta, p: int, index):
-        homography = (canonical_view(self.camera, self.data.homographies[p], self._dtype)[2]
-                      if self.mapping == "fiducials" and self.measurement.kind == "footprint"
-                      else jnp.eye(3, dtype=self._dtype))
+        homography = self._homography[p]
         width = jnp.asarray(self.measurement.width_px, self._dtype)
         theta = jnp.asarray(theta)
 
@@ -251,9 +252,7 @@ class PoseByPose:
     def predicted(self, theta) -> np.ndarray:
         """Predicted black-subtracted DN of every value and frame, masked ones too, (F, N)."""
         seen = self.radiance(theta)
-        response = np.asarray(self.data.response, np.float64) / float(self.sensor.gain)
-        exposure = np.asarray(self.data.exposure, np.float64)
-        return np.stack([response * exposure[f] * seen[p] for f, p in enumerate(self.frame_pose)])
+        return np.stack([self._response * self._exposure[f] * seen[p] for f, p in enumerate(self.frame_pose)])
 
     def residuals(self, theta) -> np.ndarray:
         """Whitened residuals (measured - predicted) / sigma, masked values 0, flattened (F N,), float64."""

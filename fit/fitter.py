@@ -143,19 +143,26 @@ def footprint_valid(capture: Capture, scenes, measurement: model.Measurement) ->
     if measurement.kind == "center":
         return np.ones((len(scenes),) + shape, bool)
     out = []
-    homographies = capture.homographies
     for p, scene in enumerate(scenes):
-        camera, (dx, dy), homography = evaluate.canonical_view(
-            capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
-        valid = evaluate.by_chunks(
-            lambda x, y: _validity(scene, camera, jnp.asarray(x), jnp.asarray(y), measurement.width_px,
-                                   measurement.order, homography),
-            capture.x_px.size, (capture.x_px.ravel() + dx, capture.y_px.ravel() + dy)).reshape(shape)
+        valid = _pose_map(capture, p, lambda camera, x, y, homography: _validity(
+            scene, camera, x, y, measurement.width_px, measurement.order, homography))
         if measurement.psf_sigma_px > 0.0:
             radius = model.psf_radius_px(measurement.psf_sigma_px)
             valid = ~ndimage.binary_dilation(~valid, structure=np.ones((3, 3), bool), iterations=radius)
         out.append(valid)
     return np.stack(out)
+
+
+def _pose_map(capture: Capture, p: int, function) -> np.ndarray:
+    """``function(camera, x, y, homography)`` over every value of pose p, (ny, nx): in fixed chunks,
+    on the canonical view of the camera (:func:`fit.evaluate.canonical_view`), so that captures of
+    any size share its compilation."""
+    homographies = capture.homographies
+    camera, (dx, dy), homography = evaluate.canonical_view(
+        capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
+    return evaluate.by_chunks(lambda x, y: function(camera, jnp.asarray(x), jnp.asarray(y), homography),
+                              capture.x_px.size, (capture.x_px.ravel() + dx, capture.y_px.ravel() + dy)
+                              ).reshape(capture.x_px.shape)
 
 
 @functools.partial(jax.jit, static_argnames=("order",))
@@ -440,17 +447,12 @@ def kink_free(capture: Capture, scenes, measurement: model.Measurement) -> np.nd
     shadow's borders, so they would bias the light's size; they are left out. The kinks move with
     the light's fitted size and position: the mask is recomputed from the fitted scenes. With a
     PSF, values within ceil(2 sigma) of a kink are left out too (the blur carries the error)."""
-    shape = capture.x_px.shape
     if measurement.kind == "center" or not any(scene.occluders for scene in scenes):
         return np.ones((len(capture.signal), capture.x_px.size), bool)
-    homographies = capture.homographies
     per_pose = []
     for p, scene in enumerate(scenes):
-        camera, (dx, dy), homography = evaluate.canonical_view(
-            capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
-        kinks = evaluate.by_chunks(
-            lambda x, y: _kinks(scene, camera, jnp.asarray(x), jnp.asarray(y), measurement.width_px, homography),
-            capture.x_px.size, (capture.x_px.ravel() + dx, capture.y_px.ravel() + dy)).reshape(shape)
+        kinks = _pose_map(capture, p, lambda camera, x, y, homography: _kinks(
+            scene, camera, x, y, measurement.width_px, homography))
         if measurement.psf_sigma_px > 0.0:
             kinks = ndimage.binary_dilation(kinks, structure=np.ones((3, 3), bool),
                                             iterations=int(np.ceil(2.0 * measurement.psf_sigma_px)))
