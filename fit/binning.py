@@ -12,25 +12,20 @@ Soft shadows need no care: the irradiance is continuous.
 
 from __future__ import annotations
 
-import dataclasses
-
-import jax.numpy as jnp
+import jax
 import numpy as np
 
-from render.camera import pixel_to_receiver
-from render.raytrace import visible
-from render.scene import albedo_at, receiver_points
+from fit import evaluate
+from render.measurement import footprint_edges
 
 
 def straddling_blocks(capture, scenes) -> np.ndarray:
-    """(P, ny, nx) bool: the binned values, per pose, whose block contains an edge.
+    """(P, ny, nx) bool: the binned values, per pose, whose block an edge crosses.
 
-    Points every half pixel over the block's square, its boundary included
-    (the pixel centres, edges and corners), are classified by what they see
-    (which reference patch, or the bare receiver, and whether the line of
-    sight is clear); a block whose points disagree straddles an edge. An
-    edge inside the square crosses between two of them unless it cuts off
-    less than half a pixel's corner. All False for an unbinned capture.
+    An edge crosses a block where a reference patch, or with the camera mapping an occluder's
+    silhouette, covers part of the block's square but neither none nor all of it
+    (:func:`render.measurement.footprint_edges`: exact polygon coverage, no sampling). All False
+    for an unbinned capture.
 
     Such blocks are left out although the footprint model would treat their
     coverage exactly: a block's value weights its pixels by their colour
@@ -46,30 +41,16 @@ def straddling_blocks(capture, scenes) -> np.ndarray:
     shape = capture.x_px.shape
     if b == 1:
         return np.zeros((len(scenes),) + shape, bool)
+    # the blocks' squares: b raw pixels wide, centred on the block's geometric centre
     rows, columns = np.indices(shape)
-    offsets = np.arange(2 * b + 1) * 0.5 - 0.5  # the block's pixel centres, edges and corners, every half pixel
-    x = (columns * b)[..., None, None] + offsets[None, :]  # (ny, nx, 2b + 1, 2b + 1)
-    y = (rows * b)[..., None, None] + offsets[:, None]
-    homographies = capture.homographies
-    out = []
-    for p, scene in enumerate(scenes):
-        receiver = scene.receiver
-        count = receiver.patch_albedos.shape[0]
-        labels = dataclasses.replace(receiver, albedo=jnp.asarray(-1.0, receiver.origin.dtype),
-                                     patch_albedos=jnp.arange(count, dtype=receiver.origin.dtype))
-        if homographies is None:
-            _, points, hits = pixel_to_receiver(capture.camera, receiver, jnp.asarray(x), jnp.asarray(y))
-            points = jnp.where(hits[..., None], points, receiver.origin)
-            origin = jnp.broadcast_to(capture.camera.position, points.shape)
-            seen = np.asarray(hits & visible(scene.occluders, origin, points))
-        else:
-            mapped = np.einsum("ij,...j->...i", homographies[p], np.stack([x, y, np.ones_like(x)], axis=-1))
-            st = mapped[..., :2] / mapped[..., 2:]
-            points = receiver_points(receiver, jnp.asarray(st[..., 0]), jnp.asarray(st[..., 1]))
-            seen = np.ones(x.shape, bool)
-        label = np.where(seen, np.asarray(albedo_at(labels, points)), -2.0).reshape(shape + (-1,))
-        out.append(np.any(label != label[..., :1], axis=-1))
-    return np.stack(out)
+    x_center, y_center = columns * b + 0.5 * (b - 1), rows * b + 0.5 * (b - 1)
+    return np.stack([evaluate.map_values(capture, p, lambda camera, x, y, homography, scene=scene: _edges(
+        scene, camera, x, y, float(b), homography), (x_center, y_center)) for p, scene in enumerate(scenes)])
+
+
+@jax.jit
+def _edges(scene, camera, x, y, width_px, homography):
+    return footprint_edges(scene, camera, x, y, width_px, homography)
 
 
 # Values rendered per model evaluation (poses x values per pose) up to which a fit runs unbinned when

@@ -337,15 +337,21 @@ def binned(capture: Capture, factor: int) -> Capture:
     The dark-signal maps are summed like the signal; ``psf_sigma_px`` and
     ``prnu_rms`` stay per raw pixel (see :class:`Capture`).
 
+    A binned capture (binning b) can be binned again: each ``factor`` x ``factor`` block of its
+    values becomes one value of binning b x factor (any whole ``factor`` >= 2: its values hold
+    whole Bayer cells already), the same as binning the raw frames by b x factor.
+
     Raises:
-        CaptureError: ``factor`` not an even integer >= 2, or larger than the frame.
+        CaptureError: ``factor`` not an even integer >= 2 (an integer >= 2 for a binned capture),
+            or larger than the frame.
     """
     ny, nx = capture.signal.shape[1:]
-    if capture.binning != 1:
-        raise CaptureError(f"the capture is already binned ({capture.binning} px); bin the unbinned capture")
-    if isinstance(factor, bool) or not isinstance(factor, (int, np.integer)) or factor < 2 or factor % 2:
+    whole = not isinstance(factor, bool) and isinstance(factor, (int, np.integer)) and factor >= 2
+    if capture.binning == 1 and not (whole and factor % 2 == 0):
         raise CaptureError(f"binning must be 1 or an even whole number of pixels (whole 2 x 2 Bayer cells), "
                            f"got {factor!r} px")
+    if capture.binning != 1 and not whole:
+        raise CaptureError(f"binning a binned capture again needs a whole factor >= 2, got {factor!r}")
     if factor > min(nx, ny):
         raise CaptureError(f"binning {factor} px is larger than the {nx} x {ny} px frame")
     by, bx = ny // factor, nx // factor
@@ -355,8 +361,9 @@ def binned(capture: Capture, factor: int) -> Capture:
         a = a.reshape(a.shape[:-2] + (by, factor, bx, factor))
         return np.moveaxis(a, -3, -2).reshape(a.shape[:-4] + (by, bx, factor * factor))
 
-    response = blocks(capture.response)  # single pixels' responses (the capture is unbinned)
+    response = blocks(capture.response)  # the values' responses (single pixels' when unbinned)
     block_response = response.sum(axis=-1)
+    peak = blocks(capture.peak_share * capture.response).max(axis=-1)  # the brightest single pixel's response
     def centroid(coordinate):  # the response-weighted centre: the colour channels' responses differ
         return (blocks(coordinate) * response).sum(-1) / block_response
 
@@ -369,8 +376,8 @@ def binned(capture: Capture, factor: int) -> Capture:
         hot=blocks(capture.hot).any(-1), x_px=centroid(capture.x_px), y_px=centroid(capture.y_px),
         suspect=None if capture.suspect is None else (
             blocks(capture.hot).any(-1) & ~blocks(capture.hot & ~capture.suspect).any(-1)),
-        response=block_response, peak_share=response.max(axis=-1) / block_response,
-        binning=factor)
+        response=block_response, peak_share=peak / block_response,
+        binning=capture.binning * factor)
 
 
 def _camera(camera_doc, mapping, resolution) -> PinholeCamera:

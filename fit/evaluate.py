@@ -37,6 +37,7 @@ from render import psf
 
 CHUNK = 2048  # values per call of a compiled chunk program: every capture size runs the same programs
 CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of this resolution (see canonical_view)
+MEMO_SIZE = 2  # radiances of every value a problem keeps, by theta (the outlier loop asks twice at one theta)
 _PROGRAMS: dict = {}
 
 
@@ -80,20 +81,65 @@ def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Mea
             return model.value_radiance(fitted, camera, x, y, st, homography, mapping, measurement.kind,
                                         measurement.order, width_px)
 
+        emission, albedo, geometric = linear_columns(layout)
+
         def tangents(theta, scene, base_center, camera, x, y, st, homography, width_px):
             theta = theta.astype(x.dtype)
-            basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
 
-            def along(direction):
-                return jax.jvp(lambda t: radiance(t, scene, base_center, camera, x, y, st, homography, width_px),
-                               (theta,), (direction,))
+            def seen(t):  # (L, B): B = L with the receiver's albedo 1 and its patches' 0 (dL / d rho)
+                fitted = model.apply(t, layout, scene, base_center)
+                receiver = fitted.receiver
+                albedos = jnp.stack([receiver.albedo, jnp.ones_like(receiver.albedo)])
+                patches = jnp.stack([receiver.patch_albedos, jnp.zeros_like(receiver.patch_albedos)])
 
-            # the primal does not depend on the direction: vmap leaves it unbatched (computed once)
-            value, derivative = jax.vmap(along, out_axes=(None, 1))(basis)
-            return value, derivative
+                def with_albedos(rho, patch_rho):
+                    painted = dataclasses.replace(receiver, albedo=rho, patch_albedos=patch_rho)
+                    return model.value_radiance(dataclasses.replace(fitted, receiver=painted), camera, x, y, st,
+                                                homography, mapping, measurement.kind, measurement.order, width_px)
+
+                # the irradiance does not depend on the albedos: vmap leaves it unbatched (computed once)
+                return jax.vmap(with_albedos)(albedos, patches)
+
+            if geometric:
+                basis = jnp.eye(theta.shape[0], dtype=theta.dtype)[np.asarray(geometric)]
+                # the primal does not depend on the direction: vmap leaves it unbatched (computed once)
+                value, derivative = jax.vmap(lambda d: jax.jvp(seen, (theta,), (d,)), out_axes=(None, 2))(basis)
+            else:
+                value = seen(theta)
+                derivative = jnp.zeros(value.shape + (0,), value.dtype)
+            columns = [None] * theta.shape[0]
+            for j, i in enumerate(geometric):
+                columns[i] = derivative[0, :, j]
+            if emission is not None:  # L is proportional to the emission, fitted as its log
+                columns[emission] = value[0]
+            if albedo is not None:  # L = rho B + (the patches' part), rho the logistic of theta
+                rho = jax.nn.sigmoid(theta[albedo])
+                columns[albedo] = value[1] * (rho * (1.0 - rho))
+            return value[0], jnp.stack(columns, axis=1)
 
         _PROGRAMS[key] = (jax.jit(radiance), jax.jit(tangents))
     return _PROGRAMS[key]
+
+
+def linear_columns(layout: model.ParameterLayout) -> tuple:
+    """(emission index, albedo index, geometric indices) of theta's entries.
+
+    The radiance a value sees is proportional to the light's emission (radiance, or the point
+    model's intensity; fitted as logs, so its column of dL/dtheta is L itself) and linear in the
+    albedos (L = rho B + the patches' part, B the radiance with the receiver's albedo 1 and the
+    patches' 0; fitted as a logit: rho (1 - rho) B). Only the geometric entries (size, radius,
+    position) need forward-mode tangents through the renderer."""
+    emission = albedo = None
+    geometric = []
+    for name in layout.names:
+        indices = range(layout.slices[name].start, layout.slices[name].stop)
+        if name in ("radiance", "intensity"):
+            emission = indices[0]
+        elif name == "albedo":
+            albedo = indices[0]
+        else:
+            geometric.extend(indices)
+    return emission, albedo, tuple(geometric)
 
 
 @functools.partial(jax.jit, static_argnames=("margin",))
@@ -128,6 +174,20 @@ def by_chunks(function, count: int, per_value: tuple, chunk: int = CHUNK):
     return np.concatenate([np.asarray(o) for o in outputs])[:count]
 
 
+def map_values(capture, p: int, function, coordinates=None) -> np.ndarray:
+    """``function(camera, x, y, homography)`` over every value of pose p of a capture, (ny, nx): in
+    fixed chunks, on the canonical view of its camera (:func:`canonical_view`; homography None with
+    the camera mapping), so that captures of any size share its compilation. ``coordinates``:
+    (x, y) [px] arrays (ny, nx) in place of the values' own centres."""
+    homographies = capture.homographies
+    camera, (dx, dy), homography = canonical_view(
+        capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
+    x, y = (capture.x_px, capture.y_px) if coordinates is None else coordinates
+    shape = np.shape(x)
+    return by_chunks(lambda xs, ys: function(camera, jnp.asarray(xs), jnp.asarray(ys), homography),
+                     int(np.size(x)), (np.ravel(x) + dx, np.ravel(y) + dy)).reshape(shape)
+
+
 @dataclasses.dataclass
 class PoseByPose:
     """The whitened least-squares problem of a fit, evaluated pose by pose in fixed-size chunks (see
@@ -141,6 +201,8 @@ class PoseByPose:
         scenes, base_center, camera, sensor: the model's fixed inputs (in the model's dtype).
         frame_pose: each frame's pose index.
         progress: optional callable(done, total) after each pose of an evaluation.
+        memo: the radiances of every value at the last few theta (:meth:`radiance`), shared with the
+            problem's reweighted copies (the radiance does not depend on the weights).
     """
 
     layout: model.ParameterLayout
@@ -153,6 +215,7 @@ class PoseByPose:
     sensor: object
     frame_pose: tuple
     progress: object = None
+    memo: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
         self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
@@ -243,10 +306,17 @@ class PoseByPose:
 
     def radiance(self, theta, everything: bool = True) -> dict:
         """pose -> L (N,) [W/(m^2 sr)], float64 (``everything=False``: only the weighted values, 0 elsewhere)."""
+        key = np.asarray(theta, np.float64).tobytes() if everything else None
+        if key is not None and key in self.memo:
+            return self.memo[key]
         out = {}
         for k, p in enumerate(self._poses):
             out[p] = self._seen(theta, p, everything, tangents=False)[0]
             self._report(k)
+        if key is not None:
+            while len(self.memo) >= MEMO_SIZE:
+                self.memo.pop(next(iter(self.memo)))
+            self.memo[key] = out
         return out
 
     def predicted(self, theta) -> np.ndarray:

@@ -18,7 +18,7 @@ from scipy import ndimage
 
 from fit import evaluate, goodness, model, outliers
 from fit.binning import straddling_blocks
-from fit.capture_file import PLACEHOLDER, SATURATION_MARGIN_DN, Capture  # noqa: F401  (PLACEHOLDER: public here too)
+from fit.capture_file import PLACEHOLDER, SATURATION_MARGIN_DN, Capture, binned  # noqa: F401  (PLACEHOLDER: public here too)
 from fit.identify import diagnose
 from fit.regions import region_maps
 from fit.solvers import MAX_ITERATIONS, Solution, make_solver, solve
@@ -30,6 +30,7 @@ CLIP_GUARD_SIGMA = 4.0  # [1]: pixels predicted within this many sigma of the wh
 START_AGREEMENT_SIGMA = 1e-3  # [standard errors]: a start whose optimum is this close reached the kept one
 SIZE_CANDIDATES = (0.05, 0.1, 0.2, 0.4, 0.8)  # start sizes tried, times the light's distance to the receiver [1]
 MEASUREMENTS = ("footprint", "center")
+COARSE_VALUES = 6000  # values per frame beyond which a fit starts on a coarser binning (coarse_binning)
 _COMPILED: dict = {}
 
 
@@ -46,7 +47,9 @@ class FitResult:
         correlation: correlation matrix (P, P), order of ``layout.labels()``.
         chi2: sum of squared whitened residuals.
         dof: degrees of freedom (used values - P).
-        solution: the solver's report (iterations, converged, ...).
+        solution: the solver's report (converged, ...) of the last solve; its ``iterations`` count
+            every solve of the fit (each start's, every refit's, a coarse stage's), LM iterations
+            and Gauss-Newton steps.
         singular_values: of the whitened Jacobian at the optimum, descending.
         verdicts: unresolved directions (:func:`fit.identify.diagnose`).
         used: number of (pixel, frame) values fitted.
@@ -154,15 +157,8 @@ def footprint_valid(capture: Capture, scenes, measurement: model.Measurement) ->
 
 
 def _pose_map(capture: Capture, p: int, function) -> np.ndarray:
-    """``function(camera, x, y, homography)`` over every value of pose p, (ny, nx): in fixed chunks,
-    on the canonical view of the camera (:func:`fit.evaluate.canonical_view`), so that captures of
-    any size share its compilation."""
-    homographies = capture.homographies
-    camera, (dx, dy), homography = evaluate.canonical_view(
-        capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
-    return evaluate.by_chunks(lambda x, y: function(camera, jnp.asarray(x), jnp.asarray(y), homography),
-                              capture.x_px.size, (capture.x_px.ravel() + dx, capture.y_px.ravel() + dy)
-                              ).reshape(capture.x_px.shape)
+    """``function(camera, x, y, homography)`` over every value of pose p (:func:`fit.evaluate.map_values`)."""
+    return evaluate.map_values(capture, p, function)
 
 
 @functools.partial(jax.jit, static_argnames=("order",))
@@ -335,7 +331,8 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
                 max_iterations: int = MAX_ITERATIONS, albedo: float | None = None,
                 noise_known: bool = True, starts: int = 1, seed: int = 0,
                 dtype=jnp.float64, noise_known_exactly: bool = False,
-                measurement: str = "footprint", progress=None, pose_progress=None) -> FitResult:
+                measurement: str = "footprint", progress=None, pose_progress=None,
+                coarse: int | str = "auto") -> FitResult:
     """Fit the named parameters of a capture's scene to its frames.
 
     Args:
@@ -365,6 +362,14 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         progress: optional callable(message): a line per solver iteration (the direct LM's).
         pose_progress: optional callable(done, total) after each pose of every model evaluation
             (the direct LM's; e.g. a transient :class:`shadowfit.progress.ProgressBar`).
+        coarse: "auto" (the default), a whole factor >= 2, or 1 (none): coarse to fine. The whole
+            fit (start scan, solves, outlier loop, multi-start) first runs on the capture binned
+            this much further (:func:`fit.capture_file.binned`; "auto": :func:`coarse_binning`, the
+            direct LM only), then the full-resolution fit starts from that optimum: no start scan
+            and no first solve, each solve of its outlier loop Gauss-Newton steps first
+            (``solve(near_optimum=True)``). The optimum is the full-resolution one (the same
+            convergence test); only the number of full-resolution evaluations drops. Where the
+            coarse fit has an identifiability verdict or did not converge, the full fit runs alone.
 
     After the first solve, values beyond ``fit.outliers.OUTLIER_SIGMA`` of
     the prediction are left out and the fit repeated until that set is
@@ -381,7 +386,68 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     """
     if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) or starts < 1:
         raise ValueError(f"starts must be a whole number >= 1, got {starts!r}")
-    timings = {}
+    factor = _coarse_factor(capture, coarse, solver)
+    options = dict(solver=solver, max_iterations=max_iterations, albedo=albedo, dtype=dtype,
+                   measurement=measurement, pose_progress=pose_progress)
+    if factor == 1:
+        return _fit(capture, free, start=start, starts=starts, seed=seed, noise_known=noise_known,
+                    noise_known_exactly=noise_known_exactly, progress=progress, **options)
+    clock = time.perf_counter()
+    total = capture.binning * factor
+
+    def coarse_progress(message):
+        if progress is not None:
+            progress(f"coarse stage (binned {total} px): {message}")
+
+    rough = _fit(binned(capture, factor), free, start=start, starts=starts, seed=seed, noise_known=True,
+                 noise_known_exactly=True, progress=coarse_progress, **options)
+    coarse_s = time.perf_counter() - clock
+    if not (np.all(np.isfinite(rough.theta)) and rough.converged and not rough.verdicts):
+        # The coarse stage did not determine every parameter (its blocks lost what separates them, e.g. a
+        # reference patch narrower than a block with an edge left out), or did not converge: its optimum is
+        # no start to reject outliers from. The full fit alone.
+        if progress is not None:
+            progress(f"the coarse stage (binned {total} px) did not determine every parameter; fitting "
+                     "at full resolution from the closed-form start")
+        return _fit(capture, free, start=start, starts=starts, seed=seed, noise_known=noise_known,
+                    noise_known_exactly=noise_known_exactly, progress=progress, **options)
+    return _fit(capture, free, noise_known=noise_known, noise_known_exactly=noise_known_exactly,
+                progress=progress, refine=(rough, total, coarse_s), **options)
+
+
+def coarse_binning(capture: Capture, budget: int = COARSE_VALUES) -> int:
+    """The further binning factor of a fit's coarse stage (see :func:`fit_capture`): 1 where the
+    capture has at most ``budget`` values per frame, else the smallest factor (even for an
+    unbinned capture: whole Bayer cells) that brings it within the budget."""
+    ny, nx = capture.x_px.shape
+    if ny * nx <= budget:
+        return 1
+    step = 2 if capture.binning == 1 else 1
+    factor = step
+    while (ny // factor) * (nx // factor) > budget:
+        factor += step
+    return factor
+
+
+def _coarse_factor(capture: Capture, coarse, solver: str) -> int:
+    if isinstance(coarse, str):
+        if coarse != "auto":
+            raise ValueError(f"coarse must be 'auto' or a whole number >= 1, got {coarse!r}")
+        return coarse_binning(capture) if solver == "lm" else 1
+    if isinstance(coarse, bool) or not isinstance(coarse, (int, np.integer)) or coarse < 1:
+        raise ValueError(f"coarse must be 'auto' or a whole number >= 1, got {coarse!r}")
+    return int(coarse)
+
+
+def _fit(capture: Capture, free, solver, start=None, max_iterations=MAX_ITERATIONS, albedo=None,
+         noise_known=True, starts=1, seed=0, dtype=jnp.float64, noise_known_exactly=False,
+         measurement="footprint", progress=None, pose_progress=None, refine=None) -> FitResult:
+    """One stage of :func:`fit_capture` on the capture as given. ``refine``: None, or (the coarse
+    stage's FitResult, its binning [px], its seconds): start from its optimum, no start scan and no
+    first solve; the outlier loop as always (its 20-sigma round first: a parameter the coarse blocks
+    determine less well than a few full-resolution pixels do may put the coarse prediction several
+    sigma off a whole feature, which must not be rejected as outliers)."""
+    timings = {} if refine is None else {"coarse": refine[2]}
     clock = time.perf_counter()
     scenes = scenes_from_capture(capture, None if albedo is None else {"receiver.albedo": albedo})
     free = default_free(scenes[0]) if free is None else tuple(free)
@@ -392,9 +458,12 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     base_center = jnp.asarray(model.light_center(scenes[0].light))
     problem, compiled = least_squares(layout, capture, scenes, data, measured_by, solver, max_iterations, dtype,
                                       pose_progress)
-    theta0 = initial_theta(layout, scenes, problem)
-    for name, value in (start or {}).items():
-        theta0[layout.slices[name]] = model.to_theta(name, value)
+    if refine is None:
+        theta0 = initial_theta(layout, scenes, problem)
+        for name, value in (start or {}).items():
+            theta0[layout.slices[name]] = model.to_theta(name, value)
+    else:
+        theta0 = np.asarray(refine[0].theta, np.float64)
     timings["start"] = time.perf_counter() - clock
     clock = time.perf_counter()
 
@@ -402,19 +471,29 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         if progress is not None:
             progress(f"iteration {iteration}: chi2 = {chi2:.8g}")
 
-    trials = [solve(problem, theta, solver, compiled, max_iterations, progress=iteration_progress)
-              for theta in [theta0] + random_starts(layout, scenes[0], theta0, starts - 1, seed)]
-    solution = best_start = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
+    if refine is None:
+        trials = [solve(problem, theta, solver, compiled, max_iterations, progress=iteration_progress)
+                  for theta in [theta0] + random_starts(layout, scenes[0], theta0, starts - 1, seed)]
+        solution = best_start = min(trials, key=lambda t: t.cost if np.isfinite(t.cost) else np.inf)
+    else:  # the coarse optimum; the outlier loop's first round refits it at full resolution
+        solution = Solution(theta=theta0, cost=float("nan"), iterations=0, converged=False,
+                            gradient_norm=float("nan"), solver=solver, newton_decrement=float("nan"))
     found = None
     if np.all(np.isfinite(solution.theta)):  # the reweighted solves, leaving out the outliers
         allowed = fitted_mask(unsuspected(capture), scenes, measured_by, valid).reshape(weight_shape(capture))
         solution, problem, found = _without_outliers(capture, solution, problem, compiled, solver, max_iterations,
                                                      layout, scenes, base_center, measured_by, iteration_progress,
                                                      allowed)
+    # iterations: every solve's (each start's, every refit's, the coarse stage's)
+    earlier = sum(t.iterations for t in trials if t is not best_start) if refine is None else refine[0].solution.iterations
+    solution = dataclasses.replace(solution, iterations=solution.iterations + earlier)
     timings["compile_and_solve"] = time.perf_counter() - clock
     clock = time.perf_counter()
     weight = np.asarray(problem.observations.weight)
-    normal, _, final_residuals = problem.normal_equations(solution.theta)
+    if solution.normal is not None and solution.residuals is not None:  # the last evaluation's, at this theta
+        normal, final_residuals = solution.normal, solution.residuals
+    else:
+        normal, _, final_residuals = problem.normal_equations(solution.theta)
     result = summarise(layout, solution, normal, int(np.count_nonzero(weight)), scenes, base_center, timings)
     summary = {"frames": int(len(capture.signal)), "values": int(weight.size),
                "used": result.used, "binning": int(capture.binning), "pixel_mapping": capture.pixel_mapping,
@@ -423,9 +502,11 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
                                "gauss_legendre_order": measured_by.order if measured_by.kind == "footprint" else None,
                                "psf_sigma_px": measured_by.psf_sigma_px * capture.binning,
                                "values_left_out_as_inexact": int(np.count_nonzero(
-                                   capture.usable & ~valid[capture.pose]))}}
-    result = dataclasses.replace(result, observations=problem.observations,
-                                 starts=start_agreement(trials, best_start, result), data=summary, outliers=found)
+                                   capture.usable & ~valid[capture.pose]))},
+               "coarse_binning": None if refine is None else int(refine[1])}
+    agreement = start_agreement(trials, best_start, result) if refine is None else refine[0].starts
+    result = dataclasses.replace(result, observations=problem.observations, starts=agreement, data=summary,
+                                 outliers=found)
     mismatched = result.reduced_chi2 > goodness.mismatch_limit(result.dof) and np.isfinite(result.chi2)
     if not noise_known or (mismatched and not noise_known_exactly):
         result = scaled_by_reduced_chi2(result)
@@ -466,6 +547,8 @@ def _kinks(scene, camera, x, y, width_px, homography):
 
 
 KINK_ROUNDS = 3  # times the kink mask is recomputed from the fitted scenes before it must be stable
+WEIGHTS_AT_SIGMA = 0.05  # [standard errors]: the final weights come from a prediction this close to the optimum
+WEIGHT_ROUNDS = 3  # reweighted solves at most, to bring it there (each from the last optimum)
 
 
 def unsuspected(capture: Capture) -> Capture:
@@ -487,11 +570,16 @@ def _without_outliers(capture, solution, problem, compiled, solver, max_iteratio
     ``allowed`` (F, N): the values the loop may use, the first solve's and the neighbour test's
     suspects (readmitted where the fitted model explains them; :attr:`fit.capture_file.Capture.suspect`);
     None: the first solve's.
+    Every refit starts at the last optimum, with Gauss-Newton steps first (``solve(near_optimum=True)``).
 
     Every refit weights the values by the noise model at the current prediction (:func:`guarded_weights`
     explains why); the loop refits at least once, so the first solve's weights from the measured
-    values never reach the result. One reweighted solve suffices: fixed smooth weights give an
-    unbiased estimating equation, whatever small error the prediction they come from has."""
+    values never reach the result. Fixed smooth weights give an unbiased estimating equation, whatever
+    small error the prediction they come from has; but the optimum still moves with that prediction
+    (by about 1e-2 standard errors per 0.3 of them between the two points), so that it would depend
+    on the path that led to it (a coarse stage's start, the first solve's). The weights are therefore
+    refitted until the prediction they come from lies within WEIGHTS_AT_SIGMA standard errors of the
+    optimum: the fixed point, the same whatever the path (to about 1e-3 standard errors)."""
     usable = np.asarray(problem.observations.weight) > 0
     if allowed is not None:
         usable = usable | allowed
@@ -512,9 +600,12 @@ def _without_outliers(capture, solution, problem, compiled, solver, max_iteratio
 
     def refit(mask):
         predicted = state["problem"].predicted(state["solution"].theta)
+        state["weights_at"] = np.asarray(state["solution"].theta, np.float64)
         weight = guarded_weights(capture, predicted, candidates & ~mask)
         new_problem = problem.reweighted(weight)
-        new = solve(new_problem, state["solution"].theta, solver, compiled, max_iterations, progress=progress)
+        new = solve(new_problem, state["solution"].theta, solver, compiled, max_iterations, progress=progress,
+                    near_optimum=True)
+        state["iterations"] = state.get("iterations", 0) + new.iterations
         if np.all(np.isfinite(new.theta)):
             state["solution"], state["problem"] = new, new_problem
         else:  # diverged (a degenerate model): keep the last finite solve, reported as not converged
@@ -527,7 +618,17 @@ def _without_outliers(capture, solution, problem, compiled, solver, max_iteratio
             break
         candidates = usable & mask
         found = outliers.reject(candidates, z_of, refit)
-    return state["solution"], state["problem"], found
+    for _ in range(WEIGHT_ROUNDS):  # the weights at the optimum (see above)
+        normal = state["solution"].normal
+        if normal is None or "weights_at" not in state or not np.all(np.isfinite(normal)):
+            break
+        sigma = np.sqrt(np.maximum(np.diag(np.linalg.pinv(normal)), 0.0))
+        moved = np.abs(np.asarray(state["solution"].theta) - state["weights_at"])
+        if np.all(moved <= WEIGHTS_AT_SIGMA * sigma):
+            break
+        refit(found.mask)
+    total = state.get("iterations", 0) + solution.iterations
+    return dataclasses.replace(state["solution"], iterations=total), state["problem"], found
 
 
 def capture_prnu(capture) -> float:

@@ -50,11 +50,14 @@ class Solution:
     Attributes:
         theta: the optimum, float64 (P,).
         cost: 0.5 sum r^2 at the optimum (chi^2 / 2).
-        iterations: iterations taken.
+        iterations: iterations taken: the solver's, plus the Gauss-Newton steps of :func:`solve`.
         converged: the point is an optimum (see :func:`solve`).
         gradient_norm: |J^T r| at the optimum [sigma].
         solver: its name.
         newton_decrement: chi^2 decrease the remaining Gauss-Newton step predicts.
+        normal: J^T J (P, P) at ``theta``, float64, as the last evaluation left it (the covariance
+            needs no other evaluation); None where unknown.
+        residuals: the whitened residuals at ``theta`` (M,), float64; None where unknown.
     """
 
     theta: np.ndarray
@@ -64,6 +67,8 @@ class Solution:
     gradient_norm: float
     solver: str
     newton_decrement: float
+    normal: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
+    residuals: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
 
 
 def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int = MAX_ITERATIONS,
@@ -266,7 +271,7 @@ class MaterializedProblem:
 
 
 def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
-          max_iterations: int = MAX_ITERATIONS, progress=None) -> Solution:
+          max_iterations: int = MAX_ITERATIONS, progress=None, near_optimum: bool = False) -> Solution:
     """Run a solver and report honestly whether it converged.
 
     Args:
@@ -278,6 +283,9 @@ def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
             :func:`make_solver` (its data are ``problem.data``); None for the direct LM, which works on
             the problem's normal equations.
         progress: optional callable(iteration, chi2) of the direct LM.
+        near_optimum: theta0 is expected within a few standard errors of the optimum (a fit of the
+            same data binned coarser, :func:`fit.fitter.fit_capture`): Gauss-Newton steps first
+            (two normal-equation evaluations where they converge), the solver only if they do not.
 
     The solver's point is polished by Gauss-Newton steps (at most
     ``MAX_POLISH_STEPS``, each kept only if it lowers chi^2 or moves theta
@@ -291,21 +299,37 @@ def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
     ``FLOAT32_NEWTON_DECREMENT_TOLERANCE``, 3e-2), whatever the solver's own
     stopping test said. The solver may therefore stop early (``STEP_TOLERANCE``).
     """
-    from fit.evaluate import gauss_newton_step
-
     tolerance = (FLOAT32_NEWTON_DECREMENT_TOLERANCE if _model_dtype(problem) == jnp.float32
                  else NEWTON_DECREMENT_TOLERANCE)
+    if near_optimum:
+        # stops as soon as the point is converged (each further evaluation a full-resolution one)
+        polished = _polish(problem, np.asarray(theta0, np.float64), tolerance, tolerance)
+        if polished.converged:
+            return dataclasses.replace(polished, solver=solver)
+        steps = polished.iterations
+        theta0 = polished.theta if np.all(np.isfinite(polished.theta)) else theta0
+    else:
+        steps = 0
     if compiled is None:
         theta, iterations, _ = direct_levenberg_marquardt(problem, theta0, max_iterations, progress=progress)
     else:
         theta, iterations, _ = compiled(jnp.asarray(theta0), *problem.data)
-    theta = np.asarray(theta, np.float64)
+    polished = _polish(problem, np.asarray(theta, np.float64), tolerance)
+    return dataclasses.replace(polished, iterations=steps + int(iterations) + polished.iterations, solver=solver)
+
+
+def _polish(problem, theta, tolerance, enough: float = POLISHED_DECREMENT) -> Solution:
+    """Gauss-Newton steps from theta while they lower chi^2 (see :func:`solve`), until the step left
+    would gain less than ``enough`` [chi^2]; converged where that is at most ``tolerance``;
+    ``iterations``: the steps kept."""
+    from fit.evaluate import gauss_newton_step
+
     normal, gradient, residuals = problem.normal_equations(theta)
-    decrement, polishes = float("nan"), 0
+    decrement, polishes, steps = float("nan"), 0, 0
     while _finite(theta, residuals, normal, gradient):
         step = gauss_newton_step(normal, gradient)
         decrement = float(gradient @ step)  # predicted chi^2 decrease of the remaining Gauss-Newton step
-        if decrement <= POLISHED_DECREMENT or polishes == MAX_POLISH_STEPS:
+        if decrement <= enough or polishes == MAX_POLISH_STEPS:
             break
         # A Gauss-Newton step from near the optimum converges quadratically; kept only if it lowers chi^2.
         polished = theta - step
@@ -318,10 +342,12 @@ def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
                 and (small or polished_residuals @ polished_residuals <= residuals @ residuals)):
             break
         theta, residuals, normal, gradient = polished, polished_residuals, polished_normal, polished_gradient
+        steps += 1
     finite = _finite(theta, residuals, normal, gradient)  # False: a solver that left the physical range, reported
     return Solution(theta=theta, cost=float(0.5 * residuals @ residuals) if finite else float("nan"),
-                    iterations=int(iterations), converged=finite and decrement <= tolerance,
-                    gradient_norm=float(np.linalg.norm(gradient)), solver=solver, newton_decrement=decrement)
+                    iterations=steps, converged=finite and decrement <= tolerance,
+                    gradient_norm=float(np.linalg.norm(gradient)), solver="", newton_decrement=decrement,
+                    normal=np.asarray(normal, np.float64), residuals=np.asarray(residuals, np.float64))
 
 
 def _model_dtype(problem):

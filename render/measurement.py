@@ -454,6 +454,76 @@ def _occluder_edges(occluder, corners):
     return [(i, (i + 1) % count) for i in range(count)]
 
 
+def footprint_edges(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0,
+                    receiver_from_pixel=None) -> Array:
+    """Which square footprints an albedo edge or an occluder silhouette crosses, exactly.
+
+    A footprint holds an edge where a reference patch (a rectangle in receiver (s, t), mapped into
+    the image by the camera or by the inverse of ``receiver_from_pixel``) or, with the camera, an
+    occluder's projected silhouette covers part of its square but neither none nor all of it
+    (:func:`render.coverage.square_overlap`, within the rounding tolerance of
+    :func:`footprint_radiance`). Patches or occluders that cannot be projected exactly (a corner at
+    or behind the camera) count as crossing no footprint here: :func:`footprint_radiance` marks
+    those footprints invalid where its nodes disagree. No irradiance is evaluated.
+
+    Args:
+        scene, camera, x, y, width_px, receiver_from_pixel: as in :func:`footprint_radiance`.
+
+    Returns:
+        bool, shape broadcast(x, y).shape.
+    """
+    receiver = scene.receiver
+    dtype, x, y = _footprint_centres("footprint_edges", scene, camera, x, y, receiver_from_pixel)
+    shape = x.shape
+    width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
+    center = jnp.stack([x.reshape(-1), y.reshape(-1)], axis=-1)
+    half = 0.5 * width
+    square_area = width * width
+    crossed = jnp.zeros(center.shape[:1], bool)
+
+    def partial(polygons_px, exact):
+        area = jnp.zeros_like(width)
+        vertices = []
+        for polygon in polygons_px:
+            area = area + square_overlap(jnp.where(exact, polygon, 0.0), center, half)[0]
+            vertices.append(polygon)
+        tol = _coverage_tolerance(jnp.where(exact, jnp.concatenate(vertices), 0.0), center, half, square_area)
+        return exact & (area > tol) & (area < square_area - tol)
+
+    patch_count = receiver.patch_albedos.shape[0]
+    if patch_count:
+        corners_st = _patch_corners(receiver)  # (P, 4, 2)
+        if receiver_from_pixel is None:
+            corners_px, depth = project(camera, receiver_points(receiver, corners_st[..., 0], corners_st[..., 1]))
+            exact = jnp.all(depth > 0, axis=-1)
+        else:
+            pixel_from_receiver = jnp.linalg.inv(jnp.asarray(receiver_from_pixel, dtype))
+            mapped = corners_st @ pixel_from_receiver[:, :2].T + pixel_from_receiver[:, 2]
+            w_back = mapped[..., 2]
+            exact = jnp.all(w_back > 0, axis=-1) | jnp.all(w_back < 0, axis=-1)
+            corners_px = mapped[..., :2] / jnp.where(w_back != 0, w_back, 1.0)[..., None]
+        for k in range(patch_count):
+            crossed = crossed | partial([corners_px[k]], exact[k])
+    if receiver_from_pixel is None:
+        camera_side = jnp.dot(receiver.normal, camera.position - receiver.origin)
+        side_sign = jnp.where(camera_side >= 0, 1.0, -1.0).astype(dtype)
+        for occluder in scene.occluders:
+            pieces = occluder_pieces(occluder)
+            vertices = jnp.concatenate([piece.vertices for piece in pieces], axis=0)
+            _, depth = project(camera, vertices)
+            heights = side_sign * ((vertices - receiver.origin) @ receiver.normal)
+            exact = (camera_side != 0) & jnp.all(depth > 0) & jnp.all(heights >= 0)
+            polygons = []
+            for piece in pieces:
+                piece_px, _ = project(camera, piece.vertices)
+                if piece.one_sided:  # a box's back face adds nothing: collapsed to one point
+                    facing = jnp.dot(piece.normal, camera.position - piece.vertices[0]) > 0
+                    piece_px = jnp.where(facing, piece_px, piece_px[:1])
+                polygons.append(piece_px)
+            crossed = crossed | partial(polygons, exact)
+    return crossed.reshape(shape)
+
+
 def shadow_kink_in_footprint(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0,
                              receiver_from_pixel=None, samples: int = KINK_SAMPLES,
                              disk_shadow_sides: int = DISK_SHADOW_SIDES) -> Array:

@@ -55,11 +55,13 @@ def test_fit_writes_result_json(capture_dir, tmp_path, capsys):
     assert document["derived"]["intensity"]["unit"] == "W/sr" and document["derived"]["flux"]["unit"] == "W"
     assert document["correlation"]["labels"] == ["radiance", "size[0]", "size[1]", "albedo", "position[0]",
                                                  "position[1]", "position[2]"]
-    assert set(document["timings_s"]) == {"start", "compile_and_solve", "covariance"}
+    # 96 x 64 px: more than 6000 values per frame, so a coarse stage (48 x 32 blocks) ran first
+    assert set(document["timings_s"]) == {"coarse", "start", "compile_and_solve", "covariance"}
     assert document["identifiability"] == [] and document["model"] == "area"
     measurement = document["data"].pop("measurement")
     assert document["data"] == {"frames": 4, "values": 4 * NX * NY, "used": document["dof"] + 7, "binning": 1,
-                                "pixel_mapping": "camera", "dtype": "float64", "image_shape": [NY, NX]}
+                                "pixel_mapping": "camera", "dtype": "float64", "image_shape": [NY, NX],
+                                "coarse_binning": 2}
     assert measurement["kind"] == "footprint" and measurement["footprint_px"] == 1.0
     assert measurement["psf_sigma_px"] == 0.0 and measurement["gauss_legendre_order"] == 2
     assert document["model_mismatch"] is None and document["outliers"]["threshold_sigma"] == 5.0

@@ -76,9 +76,11 @@ def test_jaxopt_optimum_agrees_with_scipy_least_squares(fitted):
     reference = scipy.optimize.least_squares(
         lambda t: np.asarray(residual(jnp.asarray(t), *args)), result.theta + 0.01,
         jac=lambda t: np.asarray(jacobian(jnp.asarray(t), *args)), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    # 1e-8 relative; the light's x and y, about 4e-5 m from 0 with standard errors of about 1e-3 m,
-    # to 1e-10 m absolute (1e-7 standard errors)
-    np.testing.assert_allclose(result.theta, reference.x, rtol=1e-8, atol=1e-10)
+    # The fit stops where the Gauss-Newton step left gains less than 1e-6 chi^2 (fit.solvers.solve):
+    # within 1e-3 standard errors of the optimum, which MINPACK reaches to rounding.
+    sigma = np.sqrt(np.diag(result.covariance_theta))
+    assert result.solution.newton_decrement <= 1e-6
+    assert np.max(np.abs(result.theta - reference.x) / sigma) < 1e-3
 
 
 def test_broken_captures_are_refused(capture_dir, tmp_path):
@@ -189,8 +191,14 @@ def test_binned_capture_sums_blocks_and_keeps_the_model_exact():
     for factor in (3, 0, 1.5, 16):
         with pytest.raises(CaptureError, match="binning"):
             binned(fake, factor)
-    with pytest.raises(CaptureError, match="already binned"):
-        binned(out, 2)
+    # Binning a binned capture again is binning the raw pixels by the product (the coarse stage of a fit).
+    twice, once = binned(out, 2), binned(fake, 2 * b)
+    assert twice.binning == once.binning == 2 * b
+    for name in ("signal", "response", "peak_share", "x_px", "y_px", "hot", "clipped"):
+        np.testing.assert_allclose(getattr(twice, name), getattr(once, name), rtol=1e-13, err_msg=name)
+    for factor in (0, 1, 1.5, True):
+        with pytest.raises(CaptureError, match="factor"):
+            binned(out, factor)
 
 
 def _fake_capture(signal, clipped, hot, x, y, response):
