@@ -34,7 +34,7 @@ from matplotlib.path import Path
 
 from render.camera import look_at, pixel_centers, pixel_to_receiver, receiver_homography
 from render.coverage import polygon_signed_area, square_overlap
-from render.measurement import footprint_radiance, pixel_radiance, shadow_kink_in_footprint
+from render.measurement import footprint_edges, footprint_radiance, pixel_radiance, shadow_kink_in_footprint
 from render.psf import gaussian_kernel, gaussian_psf, psf_radius_px
 from render.raytrace import segment_hits_polygon, split_components, visible
 from render.scene import (
@@ -279,6 +279,28 @@ def test_edge_pixels_are_exact_mixtures_where_centre_sampling_fails(truth):
     centre_error = np.abs(truth["centre"] - reference)[edge] / scale
     assert error.max() < EDGE_ATOL
     assert np.median(centre_error) > 50 * EDGE_ATOL
+
+
+def test_footprint_edges_flag_the_pixels_that_centre_samples_find_mixed(truth):
+    """footprint_edges (exact coverage of the patch and the plate's silhouette) against the
+    independent 16 x 16 grid of centre samples per pixel of the fixture: every pixel whose samples
+    see two albedos or the plate and the receiver is flagged; a flagged pixel the samples find
+    uniform is one whose edge cuts off less than the samples resolve (a corner clip)."""
+    scene, camera = _scene(), _camera()
+    x, y = truth["x"], truth["y"]
+    o = (np.arange(CLASS_GRID) + 0.5) / CLASS_GRID - 0.5
+    seen, _ = _pixel_state(scene, camera, jnp.asarray(x[:, None, None] + o[:, None] + 0 * o),
+                           jnp.asarray(y[:, None, None] + 0 * o[:, None] + o))
+    seen = np.asarray(seen).reshape(x.size, -1)
+    mixed = seen.min(axis=1) != seen.max(axis=1)
+    flagged = np.asarray(jax.jit(footprint_edges)(scene, camera, jnp.asarray(x), jnp.asarray(y), 1.0))
+    assert mixed.sum() > 20 and np.all(flagged[mixed])
+    assert np.count_nonzero(flagged & ~mixed) <= 0.2 * mixed.sum()
+    without = dataclasses.replace(scene, occluders=(),
+                                  receiver=dataclasses.replace(scene.receiver, patch_albedos=jnp.zeros(0),
+                                                               patch_centers=jnp.zeros((0, 2)),
+                                                               patch_sizes=jnp.zeros((0, 2))))
+    assert not np.any(np.asarray(footprint_edges(without, camera, jnp.asarray(x), jnp.asarray(y), 1.0)))
 
 
 def test_kink_pixels_known_limitation(truth):
