@@ -134,9 +134,6 @@ def timed_fits(capture, free, repeats: int) -> dict:
 
 
 def child(row: str, capture_dir: str, repeats: int) -> dict:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)  # a script at the edge: float64 must be available
     import fit
 
     free = ("radiance", "size", "albedo")
@@ -234,6 +231,9 @@ def main(argv=None) -> int:
     parser.add_argument("--child-out", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # a script at the edge: float64 must be available
     if args.child:
         Path(args.child_out).write_text(json.dumps(child(args.child, args.capture, args.repeats)))
         return 0
