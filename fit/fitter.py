@@ -549,6 +549,8 @@ def _kinks(scene, camera, x, y, width_px, homography):
 KINK_ROUNDS = 3  # times the kink mask is recomputed from the fitted scenes before it must be stable
 WEIGHTS_AT_SIGMA = 0.05  # [standard errors]: the final weights come from a prediction this close to the optimum
 WEIGHT_ROUNDS = 3  # reweighted solves at most, to bring it there (each from the last optimum)
+INTERMEDIATE_DECREMENT = 1e-3  # [chi^2]: an outlier round's solve stops here (within 0.03 standard errors);
+# the last one is then finished to fit.solvers.NEWTON_DECREMENT_TOLERANCE
 
 
 def unsuspected(capture: Capture) -> Capture:
@@ -598,13 +600,17 @@ def _without_outliers(capture, solution, problem, compiled, solver, max_iteratio
         sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
         return (signal - predicted) / sigma
 
-    def refit(mask):
+    def refit(mask, strict=False):
         predicted = state["problem"].predicted(state["solution"].theta)
         state["weights_at"] = np.asarray(state["solution"].theta, np.float64)
         weight = guarded_weights(capture, predicted, candidates & ~mask)
         new_problem = problem.reweighted(weight)
+        # a round that another may follow needs its optimum to a few 1e-2 standard errors only
         new = solve(new_problem, state["solution"].theta, solver, compiled, max_iterations, progress=progress,
-                    near_optimum=True)
+                    near_optimum=True, accept_decrement=None if strict else INTERMEDIATE_DECREMENT)
+        keep(new, new_problem)
+
+    def keep(new, new_problem):
         state["iterations"] = state.get("iterations", 0) + new.iterations
         if np.all(np.isfinite(new.theta)):
             state["solution"], state["problem"] = new, new_problem
@@ -618,6 +624,9 @@ def _without_outliers(capture, solution, problem, compiled, solver, max_iteratio
             break
         candidates = usable & mask
         found = outliers.reject(candidates, z_of, refit)
+    if "weights_at" in state and not state["solution"].converged:  # the last round's optimum, to the strict tolerance
+        keep(solve(state["problem"], state["solution"].theta, solver, compiled, max_iterations, progress=progress,
+                   near_optimum=True, evaluated=state["solution"]), state["problem"])
     for _ in range(WEIGHT_ROUNDS):  # the weights at the optimum (see above)
         normal = state["solution"].normal
         if normal is None or "weights_at" not in state or not np.all(np.isfinite(normal)):
@@ -626,7 +635,7 @@ def _without_outliers(capture, solution, problem, compiled, solver, max_iteratio
         moved = np.abs(np.asarray(state["solution"].theta) - state["weights_at"])
         if np.all(moved <= WEIGHTS_AT_SIGMA * sigma):
             break
-        refit(found.mask)
+        refit(found.mask, strict=True)
     total = state.get("iterations", 0) + solution.iterations
     return dataclasses.replace(state["solution"], iterations=total), state["problem"], found
 

@@ -58,6 +58,7 @@ class Solution:
         normal: J^T J (P, P) at ``theta``, float64, as the last evaluation left it (the covariance
             needs no other evaluation); None where unknown.
         residuals: the whitened residuals at ``theta`` (M,), float64; None where unknown.
+        gradient: J^T r at ``theta`` (P,), float64; None where unknown.
     """
 
     theta: np.ndarray
@@ -69,6 +70,7 @@ class Solution:
     newton_decrement: float
     normal: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
     residuals: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
+    gradient: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
 
 
 def make_solver(residual_fun: Callable, solver: str = "lm", max_iterations: int = MAX_ITERATIONS,
@@ -271,7 +273,8 @@ class MaterializedProblem:
 
 
 def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
-          max_iterations: int = MAX_ITERATIONS, progress=None, near_optimum: bool = False) -> Solution:
+          max_iterations: int = MAX_ITERATIONS, progress=None, near_optimum: bool = False,
+          accept_decrement: float | None = None, evaluated: Solution | None = None) -> Solution:
     """Run a solver and report honestly whether it converged.
 
     Args:
@@ -286,6 +289,11 @@ def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
         near_optimum: theta0 is expected within a few standard errors of the optimum (a fit of the
             same data binned coarser, :func:`fit.fitter.fit_capture`): Gauss-Newton steps first
             (two normal-equation evaluations where they converge), the solver only if they do not.
+        accept_decrement: with ``near_optimum``, the Gauss-Newton steps stop once the step left
+            would gain at most this [chi^2] (an intermediate solve, e.g. of an outlier round that
+            another will follow); ``converged`` is still judged at the strict tolerance.
+        evaluated: with ``near_optimum``, a Solution of this same problem at ``theta0`` whose
+            normal equations it carries: the first evaluation is not repeated.
 
     The solver's point is polished by Gauss-Newton steps (at most
     ``MAX_POLISH_STEPS``, each kept only if it lowers chi^2 or moves theta
@@ -303,8 +311,9 @@ def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
                  else NEWTON_DECREMENT_TOLERANCE)
     if near_optimum:
         # stops as soon as the point is converged (each further evaluation a full-resolution one)
-        polished = _polish(problem, np.asarray(theta0, np.float64), tolerance, tolerance)
-        if polished.converged:
+        enough = tolerance if accept_decrement is None else max(tolerance, accept_decrement)
+        polished = _polish(problem, np.asarray(theta0, np.float64), tolerance, enough, evaluated)
+        if polished.converged or polished.newton_decrement <= enough:
             return dataclasses.replace(polished, solver=solver)
         steps = polished.iterations
         theta0 = polished.theta if np.all(np.isfinite(polished.theta)) else theta0
@@ -318,13 +327,16 @@ def solve(problem, theta0, solver: str = "lm", compiled: Callable | None = None,
     return dataclasses.replace(polished, iterations=steps + int(iterations) + polished.iterations, solver=solver)
 
 
-def _polish(problem, theta, tolerance, enough: float = POLISHED_DECREMENT) -> Solution:
+def _polish(problem, theta, tolerance, enough: float = POLISHED_DECREMENT, evaluated: Solution | None = None) -> Solution:
     """Gauss-Newton steps from theta while they lower chi^2 (see :func:`solve`), until the step left
     would gain less than ``enough`` [chi^2]; converged where that is at most ``tolerance``;
-    ``iterations``: the steps kept."""
+    ``iterations``: the steps kept. ``evaluated``: a Solution at theta carrying its normal equations."""
     from fit.evaluate import gauss_newton_step
 
-    normal, gradient, residuals = problem.normal_equations(theta)
+    if evaluated is not None and evaluated.normal is not None and evaluated.gradient is not None:
+        normal, gradient, residuals = evaluated.normal, evaluated.gradient, evaluated.residuals
+    else:
+        normal, gradient, residuals = problem.normal_equations(theta)
     decrement, polishes, steps = float("nan"), 0, 0
     while _finite(theta, residuals, normal, gradient):
         step = gauss_newton_step(normal, gradient)
@@ -347,7 +359,8 @@ def _polish(problem, theta, tolerance, enough: float = POLISHED_DECREMENT) -> So
     return Solution(theta=theta, cost=float(0.5 * residuals @ residuals) if finite else float("nan"),
                     iterations=steps, converged=finite and decrement <= tolerance,
                     gradient_norm=float(np.linalg.norm(gradient)), solver="", newton_decrement=decrement,
-                    normal=np.asarray(normal, np.float64), residuals=np.asarray(residuals, np.float64))
+                    normal=np.asarray(normal, np.float64), residuals=np.asarray(residuals, np.float64),
+                    gradient=np.asarray(gradient, np.float64))
 
 
 def _model_dtype(problem):
