@@ -107,16 +107,16 @@ def timed_fits(capture, free, repeats: int) -> dict:
     from fit import evaluate
 
     counts = {"normal_equations": 0, "residuals": 0, "predicted": 0}
-    for name, key in (("normal_equations", "normal_equations"), ("residuals", "residuals"), ("predicted", "predicted")):
+    for name in counts:
         original = getattr(evaluate.PoseByPose, name)
 
-        def counted(self, *a, _original=original, _key=key, **k):
+        def counted(self, *a, _original=original, _key=name, **k):
             counts[_key] += 1
             return _original(self, *a, **k)
 
         setattr(evaluate.PoseByPose, name, counted)
     start = time.perf_counter()
-    first = fit.fit_capture(capture, free)
+    fit.fit_capture(capture, free)  # the first fit: compilation included
     first_s = time.perf_counter() - start
     warm_times = []
     for _ in range(repeats):
@@ -159,7 +159,6 @@ def child(row: str, capture_dir: str, repeats: int) -> dict:
 
 def solver_comparison(capture_dir: str, repeats: int) -> dict:
     """The direct LM and jaxopt's LM from the same start on the same (binned) problem, warm."""
-    import jax.numpy as jnp
     import numpy as np
 
     import fit
@@ -188,7 +187,6 @@ def solver_comparison(capture_dir: str, repeats: int) -> dict:
                         "max_difference_sigma": float(np.max(np.abs(solution.theta - reference.theta) / sigma)),
                         "converged": solution.converged}
     rows["values"] = int(np.count_nonzero(np.asarray(data.weight)))
-    del jnp
     return rows
 
 

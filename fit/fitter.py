@@ -389,9 +389,10 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
     factor = _coarse_factor(capture, coarse, solver)
     options = dict(solver=solver, max_iterations=max_iterations, albedo=albedo, dtype=dtype,
                    measurement=measurement, pose_progress=pose_progress)
+    alone = dict(options, start=start, starts=starts, seed=seed, noise_known=noise_known,
+                 noise_known_exactly=noise_known_exactly, progress=progress)  # the fit without a coarse stage
     if factor == 1:
-        return _fit(capture, free, start=start, starts=starts, seed=seed, noise_known=noise_known,
-                    noise_known_exactly=noise_known_exactly, progress=progress, **options)
+        return _fit(capture, free, **alone)
     clock = time.perf_counter()
     total = capture.binning * factor
 
@@ -409,8 +410,7 @@ def fit_capture(capture: Capture, free=None, solver: str = "lm", start: dict | N
         if progress is not None:
             progress(f"the coarse stage (binned {total} px) did not determine every parameter; fitting "
                      "at full resolution from the closed-form start")
-        return _fit(capture, free, start=start, starts=starts, seed=seed, noise_known=noise_known,
-                    noise_known_exactly=noise_known_exactly, progress=progress, **options)
+        return _fit(capture, free, **alone)
     return _fit(capture, free, noise_known=noise_known, noise_known_exactly=noise_known_exactly,
                 progress=progress, refine=(rough, total, coarse_s), **options)
 

@@ -159,6 +159,54 @@ def _patches_overlap(receiver: Receiver, i: int, j: int) -> Array:
     return jnp.all(gap < 0.5 * (receiver.patch_sizes[i] + receiver.patch_sizes[j]))
 
 
+def _patch_corners_px(receiver: Receiver, camera, h, w_center, count: int):
+    """(corners (P, 4, 2) [px], exact (P, N)): the patches' corners in the image, through the camera
+    or the inverse of the pixel -> (s, t) homography ``h``, and where a patch projects exactly (every
+    corner in front of the camera; with ``h``, on the side of each footprint's centre, whose
+    homography w is ``w_center`` (N,)). Corners that cannot be mapped are 0."""
+    corners_st = _patch_corners(receiver)  # (P, 4, 2)
+    if h is None:
+        corners_px, depth = project(camera, receiver_points(receiver, corners_st[..., 0], corners_st[..., 1]))
+        finite = jnp.all(depth > 0, axis=-1)
+        exact = jnp.broadcast_to(finite[:, None], (finite.shape[0], count))
+    else:
+        pixel_from_receiver = jnp.linalg.inv(h)
+        mapped = corners_st @ pixel_from_receiver[:, :2].T + pixel_from_receiver[:, 2]  # (P, 4, 3)
+        w_back = mapped[..., 2]
+        finite = jnp.all(w_back != 0, axis=-1)
+        corners_px = mapped[..., :2] / jnp.where(w_back != 0, w_back, 1.0)[..., None]
+        exact = jnp.all(w_back[:, None, :] * w_center[None, :, None] > 0, axis=-1)  # (P, N)
+    return jnp.where(finite[:, None, None], corners_px, 0.0), exact
+
+
+def _silhouette_coverage(occluder, camera, receiver: Receiver, center, half):
+    """(area (N,), moment (N, 2), exact, beyond, vertices (V, 2) [px]) of an occluder's silhouette in
+    each square: its camera-facing pieces projected and clipped (:func:`render.coverage.square_overlap`),
+    their areas and area-weighted centroids summed; ``exact`` where it projects exactly (every vertex
+    in front of the camera and on the camera's side of the receiver), ``beyond`` where it lies wholly
+    on the far side (it hides nothing)."""
+    camera_side = jnp.dot(receiver.normal, camera.position - receiver.origin)
+    side_sign = jnp.where(camera_side >= 0, 1.0, -1.0).astype(center.dtype)
+    pieces = occluder_pieces(occluder)
+    vertices = jnp.concatenate([piece.vertices for piece in pieces], axis=0)
+    vertices_px, depth = project(camera, vertices)
+    heights = side_sign * ((vertices - receiver.origin) @ receiver.normal)
+    exact = (camera_side != 0) & jnp.all(depth > 0) & jnp.all(heights >= 0)
+    beyond = jnp.all(heights < 0)
+    area = jnp.zeros(center.shape[:1], center.dtype)
+    moment = jnp.zeros_like(center)
+    for piece in pieces:
+        piece_px, _ = project(camera, piece.vertices)
+        piece_px = jnp.where(exact, piece_px, 0.0)
+        area_p, centroid_p = square_overlap(piece_px, center, half)
+        if piece.one_sided:
+            facing = jnp.dot(piece.normal, camera.position - piece.vertices[0]) > 0
+            area_p = jnp.where(facing, area_p, 0.0)
+        area = area + area_p
+        moment = moment + area_p[:, None] * centroid_p
+    return area, moment, exact, beyond, jnp.where(exact, vertices_px, 0.0)
+
+
 def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0, order: int = FOOTPRINT_ORDER,
                        receiver_from_pixel=None) -> tuple[Array, Array]:
     """Radiance averaged over square pixel footprints [W/(m^2 sr)], and where that average is exact.
@@ -328,19 +376,8 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     # Patches: exact coverage in the image, node membership where a patch cannot be projected.
     full_patch, partial_patch, region_area, region_centroid, fallback_mixed = [], [], [], [], []
     if patch_count:
-        corners_st = _patch_corners(receiver)  # (P, 4, 2)
-        if receiver_from_pixel is None:
-            corners_px, depth = project(camera, receiver_points(receiver, corners_st[..., 0], corners_st[..., 1]))
-            exact = jnp.broadcast_to(jnp.all(depth > 0, axis=-1)[:, None], (patch_count, x.shape[0]))
-            finite = jnp.all(depth > 0, axis=-1)
-        else:
-            pixel_from_receiver = jnp.linalg.inv(h)
-            mapped = corners_st @ pixel_from_receiver[:, :2].T + pixel_from_receiver[:, 2]  # (P, 4, 3)
-            w_back = mapped[..., 2]
-            finite = jnp.all(w_back != 0, axis=-1)
-            corners_px = mapped[..., :2] / jnp.where(w_back != 0, w_back, 1.0)[..., None]
-            exact = jnp.all(w_back[:, None, :] * w_center[None, :, None] > 0, axis=-1)  # (P, N)
-        corners_px = jnp.where(finite[:, None, None], corners_px, 0.0)
+        corners_px, exact = _patch_corners_px(receiver, camera, None if receiver_from_pixel is None else h,
+                                              None if receiver_from_pixel is None else w_center, x.shape[0])
         for k in range(patch_count):
             area_k, centroid_k = square_overlap(corners_px[k], center, half)
             tol = _coverage_tolerance(corners_px[k], center, half, square_area)
@@ -377,30 +414,11 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     hidden_full = jnp.zeros(x.shape, bool)
     partial_occluders = jnp.zeros(x.shape, jnp.int32)
     occluder_term = jnp.zeros_like(e_mean)
-    if occluders:
-        camera_side = jnp.dot(receiver.normal, camera.position - receiver.origin)
-        side_sign = jnp.where(camera_side >= 0, 1.0, -1.0).astype(dtype)
     for occluder, hidden in zip(occluders, hidden_nodes):
-        pieces = occluder_pieces(occluder)
-        vertices = jnp.concatenate([piece.vertices for piece in pieces], axis=0)
-        vertices_px, depth = project(camera, vertices)
-        heights = side_sign * ((vertices - receiver.origin) @ receiver.normal)
-        exact = (camera_side != 0) & jnp.all(depth > 0) & jnp.all(heights >= 0)
-        beyond = jnp.all(heights < 0)
-        area_o = jnp.zeros_like(e_mean)
-        moment_o = jnp.zeros_like(center)
-        for piece in pieces:
-            piece_px, _ = project(camera, piece.vertices)
-            piece_px = jnp.where(exact, piece_px, 0.0)
-            area_p, centroid_p = square_overlap(piece_px, center, half)
-            if piece.one_sided:
-                facing = jnp.dot(piece.normal, camera.position - piece.vertices[0]) > 0
-                area_p = jnp.where(facing, area_p, 0.0)
-            area_o = area_o + area_p
-            moment_o = moment_o + area_p[:, None] * centroid_p
+        area_o, moment_o, exact, beyond, vertices_px = _silhouette_coverage(occluder, camera, receiver, center, half)
         nonempty = area_o != 0
         centroid_o = jnp.where(nonempty[:, None], moment_o / jnp.where(nonempty, area_o, 1.0)[:, None], center)
-        tol = _coverage_tolerance(jnp.where(exact, vertices_px, 0.0), center, half, square_area)
+        tol = _coverage_tolerance(vertices_px, center, half, square_area)
         all_hidden = jnp.all(hidden, axis=(-2, -1))
         any_hidden = jnp.any(hidden, axis=(-2, -1))
         full = jnp.where(exact, area_o >= square_area - tol, ~beyond & all_hidden)
@@ -481,46 +499,21 @@ def footprint_edges(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1
     square_area = width * width
     crossed = jnp.zeros(center.shape[:1], bool)
 
-    def partial(polygons_px, exact):
-        area = jnp.zeros_like(width)
-        vertices = []
-        for polygon in polygons_px:
-            area = area + square_overlap(jnp.where(exact, polygon, 0.0), center, half)[0]
-            vertices.append(polygon)
-        tol = _coverage_tolerance(jnp.where(exact, jnp.concatenate(vertices), 0.0), center, half, square_area)
+    def partial(area, vertices_px, exact):
+        tol = _coverage_tolerance(vertices_px, center, half, square_area)
         return exact & (area > tol) & (area < square_area - tol)
 
     patch_count = receiver.patch_albedos.shape[0]
     if patch_count:
-        corners_st = _patch_corners(receiver)  # (P, 4, 2)
-        if receiver_from_pixel is None:
-            corners_px, depth = project(camera, receiver_points(receiver, corners_st[..., 0], corners_st[..., 1]))
-            exact = jnp.all(depth > 0, axis=-1)
-        else:
-            pixel_from_receiver = jnp.linalg.inv(jnp.asarray(receiver_from_pixel, dtype))
-            mapped = corners_st @ pixel_from_receiver[:, :2].T + pixel_from_receiver[:, 2]
-            w_back = mapped[..., 2]
-            exact = jnp.all(w_back > 0, axis=-1) | jnp.all(w_back < 0, axis=-1)
-            corners_px = mapped[..., :2] / jnp.where(w_back != 0, w_back, 1.0)[..., None]
+        h = None if receiver_from_pixel is None else jnp.asarray(receiver_from_pixel, dtype)
+        w_center = None if h is None else h[2, 0] * center[:, 0] + h[2, 1] * center[:, 1] + h[2, 2]
+        corners_px, exact = _patch_corners_px(receiver, camera, h, w_center, center.shape[0])
         for k in range(patch_count):
-            crossed = crossed | partial([corners_px[k]], exact[k])
+            crossed = crossed | partial(square_overlap(corners_px[k], center, half)[0], corners_px[k], exact[k])
     if receiver_from_pixel is None:
-        camera_side = jnp.dot(receiver.normal, camera.position - receiver.origin)
-        side_sign = jnp.where(camera_side >= 0, 1.0, -1.0).astype(dtype)
         for occluder in scene.occluders:
-            pieces = occluder_pieces(occluder)
-            vertices = jnp.concatenate([piece.vertices for piece in pieces], axis=0)
-            _, depth = project(camera, vertices)
-            heights = side_sign * ((vertices - receiver.origin) @ receiver.normal)
-            exact = (camera_side != 0) & jnp.all(depth > 0) & jnp.all(heights >= 0)
-            polygons = []
-            for piece in pieces:
-                piece_px, _ = project(camera, piece.vertices)
-                if piece.one_sided:  # a box's back face adds nothing: collapsed to one point
-                    facing = jnp.dot(piece.normal, camera.position - piece.vertices[0]) > 0
-                    piece_px = jnp.where(facing, piece_px, piece_px[:1])
-                polygons.append(piece_px)
-            crossed = crossed | partial(polygons, exact)
+            area, _, exact, _, vertices_px = _silhouette_coverage(occluder, camera, receiver, center, half)
+            crossed = crossed | partial(area, vertices_px, exact)
     return crossed.reshape(shape)
 
 
