@@ -476,65 +476,20 @@ def _synth(args) -> int:
 
 
 def _fit(args) -> int:
-    """The ``fit`` subcommand."""
-    from fit.analysis import analyse
-    from fit.binning import AUTO_RENDERED_VALUES, auto_binning
-    from shadowfit.progress import ProgressBar
-    from fit.capture_file import binned, load_capture, select_poses, with_scene
+    """The ``fit`` subcommand: :func:`shadowfit.pipeline.fit_directory`, then a summary on stdout."""
     from fit.model import UNITS
-    from fit.outliers import OutlierError
-    from shadowfit.pipeline import fit_outputs, read_truth
-    from shadowfit.provenance import provenance
-    from shadowfit.scene_file import scene_to_dict
+    from shadowfit.pipeline import FitInputError, fit_directory
+    from shadowfit.progress import ProgressBar
 
     output = _file_output(args.output)
-    truth = None
-    if args.truth is not None:
-        try:
-            truth = read_truth(args.truth)
-        except ValueError as error:
-            raise _CliError(str(error)) from None
-    if args.starts < 1:
-        raise _CliError(f"--starts must be >= 1, got {args.starts}")
-    binning = _binning_argument(args.binning)
-    scene = None if args.scene is None else scene_to_dict(load_scene(args.scene, jnp.float64)[0])
-    free = None if args.free is None else tuple(n.strip() for n in args.free.split(",") if n.strip())
+    options = fit_options(args)
     say = lambda message: print(f"{PROG}: fit: {message}", file=sys.stderr, flush=True)  # noqa: E731
-    say(f"loading {args.capture}")
-    capture = load_capture(args.capture)
-    if args.poses is not None:
-        capture = select_poses(capture, _pose_list(args.poses))
-    if scene is not None:
-        capture = with_scene(capture, scene)
-    if binning is None:
-        binning = auto_binning(capture.signal.shape[1:], len(set(int(p) for p in capture.pose)))
-        if binning > 1:
-            say(f"binning {binning} x {binning} px (auto: {len(set(int(p) for p in capture.pose))} poses of "
-                f"{capture.signal.shape[2]} x {capture.signal.shape[1]} px exceed {AUTO_RENDERED_VALUES} values "
-                f"per model evaluation; --binning 1 fits every pixel, slower)")
-    if binning > 1:
-        capture = binned(capture, binning)
-    say(f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values"
-        f"{f' ({binning} x {binning} px each)' if binning > 1 else ''}, "
-        f"{int(capture.usable.sum())} usable ({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot)")
-    if args.measurement == "center" and capture.psf_sigma_px > 0.0:
-        raise _CliError(f"--measurement center has no PSF, but capture.json gives optics.psf_sigma_px = "
-                        f"{capture.psf_sigma_px:g} px; use the footprint model (the default)")
-    options = {"starts": args.starts, "seed": args.seed, "dtype": jnp.float32 if args.float32 else jnp.float64,
-               "measurement": args.measurement}
     try:
-        poses = len(set(int(p) for p in capture.pose))
-        analysis = analyse(capture, free, args.solver, select_model=not args.no_model_selection, progress=say,
-                           noise_known=not args.noise_unknown, noise_known_exactly=args.noise_known_exactly,
-                           pose_progress=ProgressBar(f"{PROG}: fit: poses", transient=True) if poses > 1 else None,
-                           **options)
-    except OutlierError as error:
+        outcome = fit_directory(args.capture, output, options, command_line=args.command_line, say=say,
+                                pose_progress=ProgressBar(f"{PROG}: fit: poses", transient=True))
+    except FitInputError as error:
         raise _CliError(str(error)) from None
-    except ValueError as error:  # a free parameter the scene does not have
-        raise _CliError(f"--free: {error}") from None
-    run = provenance(args.command_line, seed=args.seed, dtype="float32" if args.float32 else "float64",
-                     truth_seed=None if truth is None else truth.get("seed"))
-    _, sidecar = fit_outputs(capture, analysis, output, truth, run)
+    analysis, sidecar = outcome.analysis, outcome.sidecar
     result = analysis.result
     state = "converged" if result.converged else "DID NOT CONVERGE"
     if result.model_mismatch is not None:
@@ -554,6 +509,19 @@ def _fit(args) -> int:
     for verdict in analysis.verdicts:
         print(f"  note: {verdict.message}")
     return 0
+
+
+def fit_options(args):
+    """The fit options (:class:`shadowfit.pipeline.FitOptions`) of parsed ``fit`` or ``batch`` arguments."""
+    from shadowfit.pipeline import FitOptions
+
+    free = None if args.free is None else tuple(n.strip() for n in args.free.split(",") if n.strip())
+    return FitOptions(free=free, solver=args.solver, truth=getattr(args, "truth", None),
+                      model_selection=not args.no_model_selection, noise_unknown=args.noise_unknown,
+                      noise_known_exactly=args.noise_known_exactly, measurement=args.measurement, scene=args.scene,
+                      binning=_binning_argument(args.binning), starts=args.starts,
+                      poses=None if args.poses is None else tuple(_pose_list(args.poses)), seed=args.seed,
+                      float32=args.float32)
 
 
 def _binning_argument(text) -> int | None:

@@ -60,6 +60,123 @@ def fit_outputs(capture, analysis, output: Path, truth: dict | None, run_provena
     return document, sidecar
 
 
+class FitInputError(ValueError):
+    """Bad input to a fit (an option, the truth file, the poses): one line naming the field and the value."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """The options of ``shadowfit fit`` (and of each capture of ``shadowfit batch``), as values.
+
+    Field by field the command line's options (``shadowfit fit --help``): ``free`` the free
+    parameters' names (None: the light's default set), ``binning`` None for auto or B [px],
+    ``poses`` None for every pose or a list of pose indices, ``scene`` a scene file's path,
+    ``truth`` a truth.json's path, ``float32`` the model's dtype.
+    """
+
+    free: tuple | None = None
+    solver: str = "lm"
+    truth: str | None = None
+    model_selection: bool = True
+    noise_unknown: bool = False
+    noise_known_exactly: bool = False
+    measurement: str = "footprint"
+    scene: str | None = None
+    binning: int | None = None
+    starts: int = 1
+    poses: tuple | None = None
+    seed: int = 0
+    float32: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOutcome:
+    """What :func:`fit_directory` wrote: the RESULT document and the analysis, the images sidecar's
+    path, the binning used."""
+
+    document: dict
+    analysis: object
+    sidecar: Path
+    binning: int
+
+
+def fit_directory(capture_dir, output, options: FitOptions = FitOptions(), command_line=None, say=None,
+                  pose_progress=None) -> FitOutcome:
+    """Fit one capture directory and write RESULT.json and RESULT.npz at ``output`` atomically: the
+    whole of ``shadowfit fit`` but the printing (the command and ``shadowfit batch`` both call it, so
+    they write the same files).
+
+    Runs in the caller's precision (the CLI and the batch workers enable float64).
+
+    Args:
+        capture_dir: the capture directory (docs/capture.md).
+        output: RESULT.json's path (its directory must exist).
+        options: :class:`FitOptions`.
+        command_line: for the provenance (default ``sys.argv``).
+        say: ``say(message)`` for progress lines (default: none).
+        pose_progress: a ``(done, total)`` callback over the poses of one model evaluation (used where
+            the capture has several poses).
+
+    Raises:
+        FitInputError: a bad option or truth file; fit.capture_file.CaptureError: a bad capture;
+        OSError: unreadable files.
+    """
+    from fit.analysis import analyse
+    from fit.binning import AUTO_RENDERED_VALUES, auto_binning
+    from fit.capture_file import binned, load_capture, select_poses, with_scene
+    from fit.outliers import OutlierError
+    from shadowfit.scene_file import load_scene, scene_to_dict
+
+    say = (lambda message: None) if say is None else say
+    output = Path(output)
+    truth = None
+    if options.truth is not None:
+        try:
+            truth = read_truth(options.truth)
+        except ValueError as error:
+            raise FitInputError(str(error)) from None
+    if options.starts < 1:
+        raise FitInputError(f"--starts must be >= 1, got {options.starts}")
+    scene = None if options.scene is None else scene_to_dict(load_scene(options.scene, jnp.float64)[0])
+    say(f"loading {capture_dir}")
+    capture = load_capture(capture_dir)
+    if options.poses is not None:
+        capture = select_poses(capture, list(options.poses))
+    if scene is not None:
+        capture = with_scene(capture, scene)
+    binning = options.binning
+    if binning is None:
+        poses = len(set(int(p) for p in capture.pose))
+        binning = auto_binning(capture.signal.shape[1:], poses)
+        if binning > 1:
+            say(f"binning {binning} x {binning} px (auto: {poses} poses of {capture.signal.shape[2]} x "
+                f"{capture.signal.shape[1]} px exceed {AUTO_RENDERED_VALUES} values per model evaluation; "
+                f"--binning 1 fits every pixel, slower)")
+    if binning > 1:
+        capture = binned(capture, binning)
+    say(f"{len(capture.signal)} frames of {capture.signal.shape[2]} x {capture.signal.shape[1]} values"
+        f"{f' ({binning} x {binning} px each)' if binning > 1 else ''}, "
+        f"{int(capture.usable.sum())} usable ({int(capture.clipped.sum())} clipped, {int(capture.hot.sum())} hot)")
+    if options.measurement == "center" and capture.psf_sigma_px > 0.0:
+        raise FitInputError(f"--measurement center has no PSF, but capture.json gives optics.psf_sigma_px = "
+                            f"{capture.psf_sigma_px:g} px; use the footprint model (the default)")
+    try:
+        analysis = analyse(capture, options.free, options.solver, select_model=options.model_selection,
+                           progress=say, noise_known=not options.noise_unknown,
+                           noise_known_exactly=options.noise_known_exactly,
+                           pose_progress=pose_progress if len(set(int(p) for p in capture.pose)) > 1 else None,
+                           starts=options.starts, seed=options.seed,
+                           dtype=jnp.float32 if options.float32 else jnp.float64, measurement=options.measurement)
+    except OutlierError as error:
+        raise FitInputError(str(error)) from None
+    except ValueError as error:  # a free parameter the scene does not have
+        raise FitInputError(f"--free: {error}") from None
+    run = provenance(command_line, seed=options.seed, dtype="float32" if options.float32 else "float64",
+                     truth_seed=None if truth is None else truth.get("seed"))
+    document, sidecar = fit_outputs(capture, analysis, output, truth, run)
+    return FitOutcome(document=document, analysis=analysis, sidecar=sidecar, binning=binning)
+
+
 def laws_output(capture, output: Path, run_provenance: dict, target=None, radius_m=None, progress=None,
                 capture_label: str | None = None) -> dict:
     """Check the laws on a capture's series and write LAWS.json atomically; returns the document.
