@@ -1,4 +1,4 @@
-"""Command-line interface: ``shadowfit render``, ``synth``, ``fit``, ``laws``, ``report`` and ``demo``.
+"""Command-line interface: ``shadowfit render``, ``synth``, ``fit``, ``batch``, ``laws``, ``report`` and ``demo``.
 
 The CLI parses arguments, loads the scene, calls the renderer and writes the
 results; it holds no physics. Every user error becomes one line
@@ -126,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     render_parser.set_defaults(handler=_render)
     _add_synth(commands)
     _add_fit(commands)
+    _add_batch(commands)
     _add_laws(commands)
     _add_report(commands)
     _add_demo(commands)
@@ -162,13 +163,19 @@ def _add_fit(commands) -> None:
     fit_parser.add_argument("-o", "--output", required=True, metavar="RESULT.json",
                             help="result file (written atomically; its directory must exist); the images "
                             "the report shows go beside it, with the suffix .npz (docs/report.md)")
+    fit_parser.add_argument("--truth", metavar="truth.json", help="also report the truth and pulls (estimate - true) / sigma")
+    _add_fit_options(fit_parser)
+    fit_parser.set_defaults(handler=_fit)
+
+
+def _add_fit_options(fit_parser) -> None:
+    """The options of a fit, shared by ``fit`` and ``batch`` (:func:`fit_options` reads them)."""
     fit_parser.add_argument("--free", metavar="NAMES",
                             help="comma-separated free parameters (default: radiance,size,albedo for a rect light)")
     fit_parser.add_argument("--solver", choices=("lm", "jaxopt-lm", "gn", "lbfgsb"), default="lm",
                             help="lm: Levenberg-Marquardt on the normal equations around the compiled model "
                             "(default; jaxopt's eager loop adds about 0.3 s per iteration); jaxopt-lm, gn, lbfgsb: "
                             "jaxopt's Levenberg-Marquardt, Gauss-Newton and L-BFGS-B")
-    fit_parser.add_argument("--truth", metavar="truth.json", help="also report the truth and pulls (estimate - true) / sigma")
     fit_parser.add_argument("--no-model-selection", action="store_true",
                             help="fit only the given model (no point-model comparison)")
     fit_parser.add_argument("--noise-unknown", action="store_true",
@@ -202,7 +209,73 @@ def _add_fit(commands) -> None:
     fit_parser.add_argument("--float32", action="store_true",
                             help="evaluate the model in float32 (faster; converged within 3e-2 standard errors "
                             "instead of 1e-3)")
-    fit_parser.set_defaults(handler=_fit)
+
+
+BATCH_DESCRIPTION = """\
+Fit many capture directories, each as `shadowfit fit` would (the same
+RESULT.json and RESULT.npz), on Dask distributed: a LocalCluster of worker
+processes on this machine (--workers N, default one per core), or an existing
+Dask cluster (--scheduler ADDRESS: `dask scheduler` and `dask worker` started
+by hand, or by dask-jobqueue on Slurm or PBS; docs/batch.md). Workers keep
+their compiled fit programs between captures: captures of one structure
+compile once per worker.
+
+  OUTDIR/LABEL/RESULT.json, RESULT.npz   each capture's fit (LABEL: its path
+                                         below the captures' common parent)
+  OUTDIR/LABEL/BATCH.json                its inputs' hash, results' hashes,
+                                         wall time, worker, compilations
+  OUTDIR/summary.csv, summary.json       one row per capture: status (ok,
+                                         model_mismatch, not_converged,
+                                         failed, pending), model, each value
+                                         with its standard error, chi2/dof,
+                                         iterations, wall time, worker, the
+                                         reason of a failure; rewritten
+                                         atomically as results arrive
+  OUTDIR/logs/worker-HOST-PID.log        each worker's start/done lines
+
+A bad capture is a failed row; it never stops the batch. A worker that dies
+(killed, out of memory) has its task run again on another worker, up to
+--allowed-failures deaths; then the capture is a failed row. --resume keeps
+the captures whose RESULT.json is complete and matches their inputs (the
+capture's files and the fit options, by SHA-256) and fits the rest.
+Progress (done, failed, running, time left) and the dashboard address go to
+stderr.
+"""
+
+BATCH_EPILOG = """\
+Exit status: 0 when every capture was fitted (model_mismatch and
+not_converged rows included: their RESULT.json says so), 1 when any capture
+failed (the table says why), 2 on bad input (a missing directory, a non-empty
+OUTDIR without --resume or --force, a bad option: one line on stderr, nothing
+written), 130 when interrupted (the table holds what finished; --resume goes
+on). The fit options are those of `shadowfit fit` (see shadowfit fit --help).
+"""
+
+
+def _add_batch(commands) -> None:
+    batch = commands.add_parser("batch", help="fit many capture directories on Dask (a local cluster or yours)",
+                                description=BATCH_DESCRIPTION, epilog=BATCH_EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    batch.add_argument("captures", nargs="+", metavar="DIR", help="capture directories (docs/capture.md)")
+    batch.add_argument("-o", "--output", required=True, metavar="OUTDIR",
+                       help="output directory (created; must be empty unless --resume or --force)")
+    where = batch.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int("--workers"), metavar="N",
+                       help="worker processes of the local cluster (default: one per CPU core)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="use the running Dask cluster whose scheduler is at ADDRESS (tcp://host:8786); "
+                       "its workers must see the capture directories and OUTDIR at the same paths")
+    batch.add_argument("--resume", action="store_true",
+                       help="keep the captures already fitted into OUTDIR with the same inputs, fit the rest")
+    batch.add_argument("--force", action="store_true", help="fit every capture again, whatever OUTDIR holds")
+    batch.add_argument("--with-truth", action="store_true",
+                       help="compare with each capture's own DIR/truth.json where it has one (truth and pulls, as "
+                       "shadowfit fit --truth DIR/truth.json)")
+    batch.add_argument("--allowed-failures", type=int, default=None, metavar="N",
+                       help="worker deaths a capture's task survives before it is a failed row (default 3, "
+                       "Dask's; local cluster only: a running scheduler keeps its own setting)")
+    _add_fit_options(batch)
+    batch.set_defaults(handler=_batch)
 
 
 SYNTH_DESCRIPTION = """\
@@ -522,6 +595,40 @@ def fit_options(args):
                       binning=_binning_argument(args.binning), starts=args.starts,
                       poses=None if args.poses is None else tuple(_pose_list(args.poses)), seed=args.seed,
                       float32=args.float32)
+
+
+def _batch(args) -> int:
+    """The ``batch`` subcommand: :func:`fit.batch.fit_many`; exit 1 when any capture failed."""
+    from fit.batch import ALLOWED_FAILURES, BatchInputError, fit_many
+
+    options = fit_options(args)
+    if options.starts < 1:
+        raise _CliError(f"--starts must be >= 1, got {options.starts}")
+    if args.allowed_failures is not None and args.allowed_failures < 0:
+        raise _CliError(f"--allowed-failures must be >= 0, got {args.allowed_failures}")
+    if args.allowed_failures is not None and args.scheduler is not None:
+        raise _CliError("--allowed-failures applies to the local cluster; a running scheduler keeps its own "
+                        "distributed.scheduler.allowed-failures")
+    if args.scene is not None and not Path(args.scene).is_file():
+        raise _CliError(f"--scene file not found: {args.scene}")
+    try:
+        outcome = fit_many(args.captures, args.output, options, workers=args.workers, scheduler=args.scheduler,
+                           resume=args.resume, force=args.force, truth_from_capture=args.with_truth,
+                           allowed_failures=ALLOWED_FAILURES if args.allowed_failures is None else args.allowed_failures,
+                           command_line=args.command_line)
+    except BatchInputError as error:
+        raise _CliError(str(error)) from None
+    except KeyboardInterrupt:
+        print(f"{PROG}: batch: interrupted; {Path(args.output) / 'summary.csv'} holds what finished "
+              f"(--resume goes on)", file=sys.stderr)
+        return 130
+    for row in outcome.rows:
+        if row["status"] == "failed":
+            print(f"  failed: {row['directory']}: {row['reason']}")
+    tally = ", ".join(f"{n} {s}" for s, n in outcome.counts.items() if n)
+    print(f"{PROG}: batch: {len(outcome.rows)} captures ({tally}) in {outcome.wall_s:.0f} s; "
+          f"table: {Path(args.output) / 'summary.csv'}")
+    return 1 if outcome.failed else 0
 
 
 def _binning_argument(text) -> int | None:
