@@ -122,8 +122,13 @@ def dask_client(workers=None, scheduler=None, allowed_failures: int = ALLOWED_FA
         yield client
 
 
-def dashboard_address(client) -> str | None:
-    """The Dask dashboard's address, where the scheduler serves one (it needs bokeh installed)."""
+def dashboard_address(client, local: bool) -> str | None:
+    """The Dask dashboard's address where one is served: Dask's dashboard needs bokeh where the
+    scheduler runs (here, for a LocalCluster)."""
+    import importlib.util
+
+    if local and importlib.util.find_spec("bokeh") is None:
+        return None
     try:
         services = client.scheduler_info().get("services", {})
     except (OSError, TimeoutError):
@@ -198,10 +203,10 @@ def fit_many(directories, outdir, options=None, workers=None, scheduler=None, cl
     if todo:
         with (contextlib.nullcontext(client) if client is not None
               else dask_client(workers, scheduler, allowed_failures)) as active:
-            dashboard = dashboard_address(active)
+            dashboard = dashboard_address(active, local=client is None and scheduler is None)
             say(f"shadowfit: batch: {len(active.scheduler_info().get('workers', {}))} workers at "
                 f"{active.scheduler.address}; dashboard: "
-                f"{dashboard or 'none (the scheduler serves one where bokeh is installed)'}")
+                f"{dashboard or 'none (Dask serves one where bokeh is installed: pip install bokeh)'}")
             _run(active, todo, rows, outdir, meta, say, clock, allowed_failures)
     for task in tasks:
         batch_worker.remove_stale_temporaries(outdir / task.label)

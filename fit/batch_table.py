@@ -3,7 +3,8 @@
 
 A row holds the capture's directory and label (its folder under OUTDIR), its status, the model,
 every fitted value with its standard error (vectors as ``size[0]``, ``size[1]``; with truth also
-``NAME_true`` and ``NAME_pull``), the fitted combinations and derived quantities, reduced chi^2,
+``NAME_true`` and ``NAME_pull``), the fitted combinations and derived quantities (their units in
+the row's ``units``, summary.json only), reduced chi^2,
 iterations, wall time, worker, what was compiled, and the one-line reason of a failure. The
 statuses (:data:`STATUSES`): ``ok``; ``model_mismatch`` (fitted, but chi^2 is beyond what the
 noise allows: RESULT.json's ``model_mismatch``); ``not_converged`` (fitted, but the solver did not
@@ -84,9 +85,12 @@ def row(directory: str, label: str, document: dict | None, entry: dict, reason: 
                iterations=document.get("iterations"))
     if document.get("model_mismatch") is not None:
         out["reason"] = document["model_mismatch"].get("message")
+    units = {}
     for group in ("parameters", "combinations", "derived"):
         for name, value in (document.get(group) or {}).items():
             out.update(_scalars(name, value))
+            units[name] = value.get("unit")
+    out["units"] = units  # summary.json only: parameter name -> unit
     return out
 
 
@@ -96,10 +100,11 @@ def pending_row(directory: str, label: str) -> dict:
 
 
 def columns(rows) -> list:
-    """The fixed columns, then every value column in the order the rows first give them."""
+    """The fixed columns, then every value column in the order the rows first give them (a row's
+    ``units`` mapping is summary.json's alone)."""
     out = list(FIXED_COLUMNS)
     for r in rows:
-        out.extend(name for name in r if name not in out)
+        out.extend(name for name in r if name not in out and name != "units")
     return out
 
 
@@ -116,7 +121,7 @@ def write_summary(outdir, rows, meta: dict, complete: bool) -> None:
     document = {"kind": "shadowfit.batch_summary", "format_version": 1, **meta, "updated_utc": now,
                 "complete": complete, "counts": counts(rows), "columns": columns(rows), "rows": list(rows)}
     text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=document["columns"], lineterminator="\n")
+    writer = csv.DictWriter(text, fieldnames=document["columns"], lineterminator="\n", extrasaction="ignore")
     writer.writeheader()
     for r in rows:
         writer.writerow({k: ("" if v is None else v) for k, v in r.items()})

@@ -378,8 +378,14 @@ def _add_report(commands) -> None:
                                  description=REPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog="Exit status: 0 on success, 2 on bad input (one line on stderr, "
                                  "nothing written).")
-    report.add_argument("result", metavar="RESULT.json", help="a fit's result (shadowfit fit), with its images "
-                        "sidecar beside it")
+    report.add_argument("result", metavar="RESULT.json", nargs="?", help="a fit's result (shadowfit fit), with its "
+                        "images sidecar beside it")
+    report.add_argument("--batch", metavar="OUTDIR", help="instead of RESULT.json: the batch report of a shadowfit "
+                        "batch output directory (its summary.json): the table and each fitted parameter across the "
+                        "captures with error bars, and the pulls where the captures had truth files (docs/batch.md)")
+    report.add_argument("--series", metavar="SERIES.csv", help="with --batch: plot against a value per capture "
+                        "instead of the capture order; a CSV file with the header capture,NAME and one row per "
+                        "capture (its directory as given to the batch, or its label)")
     report.add_argument("--laws", metavar="LAWS.json", help="law checks to include (shadowfit laws)")
     report.add_argument("--truth", metavar="truth.json", help="the truth of a synthetic capture: adds truth and "
                         "pulls")
@@ -694,6 +700,12 @@ def _report(args) -> int:
     from shadowfit.provenance import provenance
 
     output = Path(args.output)
+    if (args.batch is None) == (args.result is None):
+        raise _CliError("give either RESULT.json or --batch OUTDIR")
+    if args.batch is not None:
+        return _batch_report(args, output)
+    if args.series is not None:
+        raise _CliError("--series goes with --batch OUTDIR")
     try:
         check_output_directory(output, args.force)  # before any work
         inputs = load_inputs(args.result, laws_path=args.laws, truth_path=args.truth, bench_path=args.bench)
@@ -701,6 +713,27 @@ def _report(args) -> int:
     except ReportInputError as error:
         raise _CliError(str(error)) from None
     print(f"{PROG}: wrote {paths.get('html', output / 'report.html')}")
+    return 0
+
+
+def _batch_report(args, output: Path) -> int:
+    """``report --batch OUTDIR``: :func:`reports.batch.build_batch_report` of OUTDIR/summary.json."""
+    from reports import ReportInputError, check_output_directory, write_report
+    from reports.batch import build_batch_report, load_series, load_summary
+    from shadowfit.provenance import provenance
+
+    for option in ("laws", "truth", "bench"):
+        if getattr(args, option) is not None:
+            raise _CliError(f"--{option} goes with RESULT.json, not --batch (the batch table has each capture's pulls)")
+    try:
+        check_output_directory(output, args.force)
+        summary = load_summary(args.batch)
+        series = None if args.series is None else load_series(args.series, summary["rows"])
+        report = build_batch_report(summary, series, provenance=provenance(args.command_line))
+        paths = write_report(report, output, force=args.force)
+    except ReportInputError as error:
+        raise _CliError(str(error)) from None
+    print(f"{PROG}: wrote {paths['html']}")
     return 0
 
 

@@ -30,7 +30,7 @@ from tests.batch.captures import assert_same_result, corrupt, write_disk, write_
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
-OPTIONS = ("--no-model-selection",)
+OPTIONS = ("--no-model-selection", "--with-truth")  # each capture's truth.json: pulls in RESULT.json and the table
 GOOD = ("rect_0", "rect_1", "rect_2", "disk_0", "disk_1")
 BROKEN = "rect_broken"
 STRUCTURES = 2
@@ -67,7 +67,8 @@ def references(captures, tmp_path_factory) -> dict:
     for label in GOOD:
         (root / label).mkdir()
         out[label] = root / label / "RESULT.json"  # the name a batch gives it: RESULT.json's images entry names RESULT.npz
-        assert main(["fit", str(captures[label]), "-o", str(out[label]), *OPTIONS]) == 0
+        truth = captures[label] / "truth.json"
+        assert main(["fit", str(captures[label]), "-o", str(out[label]), "--no-model-selection", "--truth", str(truth)]) == 0
     return out
 
 
@@ -77,6 +78,11 @@ def local_batch(captures, references, tmp_path_factory):
     outdir = tmp_path_factory.mktemp("batch") / "out"
     status, out, err = _batch_subprocess([*_dirs(captures), "-o", outdir, "--workers", 2, *OPTIONS])
     return status, out, err, outdir
+
+
+def _options(directory, **changes) -> FitOptions:
+    """The fit options the batch gives a capture (OPTIONS)."""
+    return FitOptions(model_selection=False, truth=str(Path(directory) / "truth.json"), **changes)
 
 
 def _dirs(captures, names=None):
@@ -179,10 +185,9 @@ def test_bad_input_is_one_line_and_writes_nothing(captures, tmp_path, capsys):
 def test_resume_check_needs_the_same_inputs_and_complete_files(local_batch, captures):
     _, _, _, outdir = local_batch
     label = "disk_0"
-    options = FitOptions(model_selection=False)
-    digest = batch_worker.inputs_sha256(captures[label], options)
+    digest = batch_worker.inputs_sha256(captures[label], _options(captures[label]))
     assert batch_table.resumable_row(str(captures[label]), label, outdir, digest)["status"] == "ok"
-    other = batch_worker.inputs_sha256(captures[label], FitOptions(model_selection=False, seed=1))
+    other = batch_worker.inputs_sha256(captures[label], _options(captures[label], seed=1))
     assert other != digest and batch_table.resumable_row(str(captures[label]), label, outdir, other) is None
 
 
@@ -302,9 +307,9 @@ def test_resume_after_an_interrupted_run_redoes_only_what_was_missing(external_c
     interrupted = _rows(outdir)
     assert any(r["status"] == "pending" for r in interrupted.values())  # a valid table of what finished
     _wait_until_idle(outdir)  # fits that were running finish on their own
-    options = FitOptions(model_selection=False)
     complete = {label for label in (*GOOD, BROKEN) if batch_table.resumable_row(
-        str(captures[label]), label, outdir, batch_worker.inputs_sha256(captures[label], options)) is not None}
+        str(captures[label]), label, outdir, batch_worker.inputs_sha256(captures[label], _options(captures[label])))
+        is not None}
     assert 2 <= len(complete) < len(GOOD)
     before = {label: (outdir / label / "RESULT.json").stat().st_mtime_ns for label in complete}
     status, out, err = _batch_subprocess([*_dirs(captures), "-o", outdir, "--scheduler", external_cluster,
@@ -340,3 +345,40 @@ def _last_run(outdir) -> str:
     lines = sorted(line for path in (Path(outdir) / "logs").glob("*.log") for line in path.read_text().splitlines()
                    if line.split()[1] == "start")
     return lines[-1].split()[3].removeprefix("run=")
+
+
+def test_batch_report_in_headless_chromium(local_batch, captures, tmp_path, capsys):
+    from tests.browser import inspect_page
+
+    _, _, _, outdir = local_batch
+    report = tmp_path / "report"
+    assert main(["report", "--batch", str(outdir), "-o", str(report)]) == 0
+    assert capsys.readouterr().out.strip() == f"shadowfit: wrote {report / 'report.html'}"
+    page = inspect_page(report / "report.html", tmp_path / "screenshot.png")
+    assert page.console_errors == [] and page.title == "shadowfit batch report"
+    figures = sorted(p.stem for p in (report / "figures").glob("*.png"))
+    # radiance, size[0], size[1], radius, albedo, intensity, flux, and the pulls
+    assert len(figures) == 8 and "pulls" in figures and "parameter-radius" in figures
+    assert len(page.images) == len(figures)
+    for image in page.images:
+        assert image["complete"] and image["decoded"] and image["natural_width"] > 300, image
+        assert image["distinct_colours"] >= 16 and image["luminance_std"] > 1.0, image
+    table = {t["id"]: t for t in page.tables}["captures"]
+    assert "radiance [W/(m² sr)]" in table["headers"] and "status" in table["headers"]
+    assert [row[1] for row in table["rows"]] == [*GOOD, BROKEN]
+    assert [row[2] for row in table["rows"]] == ["ok"] * 5 + ["failed"]
+    assert "cannot decode the raw file" in table["rows"][-1][-1]
+    numbers = json.loads((report / "report.json").read_text())
+    assert len(numbers["pulls"]["radiance"]) == 5 and len(numbers["parameters"]["radius"]) == 2
+    # against a series value per capture (here a made-up distance) instead of the order
+    series = tmp_path / "series.csv"
+    series.write_text("capture,distance_m\n" + "".join(f"{captures[label]},{1.0 + k}\n"
+                                                       for k, label in enumerate(GOOD)))
+    assert main(["report", "--batch", str(outdir), "--series", str(series), "-o", str(tmp_path / "r2")]) == 0
+    numbers = json.loads((tmp_path / "r2" / "report.json").read_text())
+    assert numbers["x"] == "distance_m" and [p["x"] for p in numbers["parameters"]["radius"]] == [4.0, 5.0]
+    capsys.readouterr()
+    assert main(["report", "--batch", str(tmp_path), "-o", str(tmp_path / "r3")]) == 2
+    assert capsys.readouterr().err.strip() == (f"shadowfit: error: --batch {tmp_path}: no summary.json (is it a "
+                                               f"shadowfit batch output directory?)")
+    assert not (tmp_path / "r3").exists()
