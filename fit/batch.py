@@ -230,6 +230,8 @@ def _run(client, todo, rows, outdir, meta, say, clock, allowed_failures) -> None
 
     futures = {client.submit(batch_worker.run_task, task, key=f"shadowfit-fit-{task.label}-{task.run}", pure=False,
                              retries=0): task for task in todo}
+    with contextlib.suppress(Exception):  # the scheduler's own limit (a running scheduler keeps its setting)
+        allowed_failures = client.run_on_scheduler(_scheduler_allowed_failures)
     completed = as_completed(futures)
     finished, last = 0, time.perf_counter()
     try:
@@ -253,6 +255,11 @@ def _run(client, todo, rows, outdir, meta, say, clock, allowed_failures) -> None
         raise
 
 
+def _scheduler_allowed_failures(dask_scheduler=None) -> int:
+    """Runs on the scheduler: its ``distributed.scheduler.allowed-failures``."""
+    return int(dask_scheduler.allowed_failures)
+
+
 def _row_of(future, task, allowed_failures) -> dict:
     """A finished future's row: the task's own, or a failed one for a task the cluster gave up on."""
     if future.status == "finished":
@@ -261,7 +268,8 @@ def _row_of(future, task, allowed_failures) -> dict:
         reason = "cancelled on the cluster"
     else:
         error = future.exception()
-        reason = (f"the workers fitting it died {allowed_failures + 1} times (killed or out of memory; "
+        deaths = allowed_failures + 1
+        reason = (f"the workers fitting it died {deaths} time{'s' if deaths > 1 else ''} (killed or out of memory; "
                   f"allowed-failures = {allowed_failures})" if type(error).__name__ == "KilledWorker"
                   else f"{type(error).__name__}: {batch_worker.one_line(error)}")
     return batch_table.row(task.directory, task.label, None, {}, reason=reason)

@@ -288,6 +288,36 @@ def test_killed_worker_task_runs_again_elsewhere(external_cluster, references, c
         assert_same_result(outdir / label / "RESULT.json", references[label])
 
 
+def test_a_capture_whose_workers_keep_dying_is_a_failed_row(captures, tmp_path):
+    """With --allowed-failures 0 the first worker death gives up on the capture: a failed row, the
+    batch finishes (exit 1), nothing written for it."""
+    outdir = tmp_path / "out"
+    argv = [str(BIN / "shadowfit"), "batch", str(captures["disk_0"]), "-o", str(outdir), "--workers", "1",
+            "--allowed-failures", "0", *OPTIONS]
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                               start_new_session=True)
+    try:
+        pid, deadline = None, time.monotonic() + BATCH_TIMEOUT_S
+        while pid is None:
+            assert time.monotonic() < deadline and process.poll() is None, "no fit was seen starting"
+            for path in (outdir / "logs").glob("*.log") if (outdir / "logs").is_dir() else ():
+                starts = [line.split() for line in path.read_text().splitlines() if line.split()[1] == "start"]
+                if starts:
+                    pid = int(starts[0][4].removeprefix("pid="))
+            time.sleep(0.01)
+        os.kill(pid, signal.SIGKILL)
+        out, err = process.communicate(timeout=BATCH_TIMEOUT_S)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    assert process.returncode == 1, err
+    row = _rows(outdir)["disk_0"]
+    assert row["status"] == "failed" and row["attempts"] == 1
+    assert row["reason"] == "the workers fitting it died 1 time (killed or out of memory; allowed-failures = 0)"
+    assert not (outdir / "disk_0" / "RESULT.json").exists() and _no_temporaries(outdir) == []
+
+
 def test_resume_after_an_interrupted_run_redoes_only_what_was_missing(external_cluster, references, captures,
                                                                       tmp_path):
     outdir = tmp_path / "out"
