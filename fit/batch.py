@@ -58,7 +58,7 @@ def labels(directories) -> list:
     """Each capture's folder name under OUTDIR: its path relative to the captures' common parent,
     with ``/`` as ``__`` (a single capture: its own name). Deterministic, so ``--resume`` finds
     them again."""
-    paths = [Path(d).resolve() for d in directories]
+    paths = [Path(os.path.abspath(d)) for d in directories]
     if len(paths) == 1:
         return [paths[0].name or "capture"]
     common = Path(os.path.commonpath(paths))
@@ -79,10 +79,15 @@ def check_inputs(directories, outdir, workers, resume: bool, force: bool) -> Non
         path = Path(directory)
         if not path.is_dir():
             raise BatchInputError(f"capture directory not found: {directory}")
-        key = path.resolve()
+        key = os.path.abspath(path)
         if key in seen:
             raise BatchInputError(f"capture directory {directory} is given twice (also as {seen[key]})")
         seen[key] = directory
+    names = labels(directories)
+    if len(set(names)) < len(names):
+        twice = next(n for n in names if names.count(n) > 1)
+        raise BatchInputError(f"two capture directories would share the output folder {twice!r} (their paths differ "
+                              f"only in characters other than letters, digits, '.', '_' and '-'); rename one")
     if workers is not None and workers < 1:
         raise BatchInputError(f"--workers must be >= 1, got {workers}")
     if resume and force:
@@ -142,7 +147,8 @@ def fit_many(directories, outdir, options=None, workers=None, scheduler=None, cl
     """Fit many capture directories on Dask and write OUTDIR (docs/batch.md).
 
     Args:
-        directories: capture directories (docs/capture.md).
+        directories: capture directories (docs/capture.md); the table and RESULT.json record
+            their absolute paths.
         outdir: where to write: OUTDIR/LABEL/RESULT.json, RESULT.npz and BATCH.json per capture,
             OUTDIR/summary.json and summary.csv, OUTDIR/logs/ (one log per worker process).
             Must not hold anything unless ``resume`` or ``force``.
@@ -172,7 +178,9 @@ def fit_many(directories, outdir, options=None, workers=None, scheduler=None, cl
     directories = [str(d) for d in directories]
     check_inputs(directories, outdir, workers, resume, force)
     say = progress or (lambda line: print(line, file=sys.stderr, flush=True))
-    outdir = Path(outdir)
+    # absolute paths: a worker of another machine or working directory reads and writes the same files
+    directories = [os.path.abspath(d) for d in directories]
+    outdir = Path(os.path.abspath(outdir))
     names = labels(directories)
     command_line = tuple(sys.argv if command_line is None else command_line)
     run = uuid.uuid4().hex[:12]  # this run's id, in the task keys and the worker logs

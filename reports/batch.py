@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -60,7 +61,7 @@ def load_summary(outdir) -> dict:
 
 def load_series(path, rows) -> tuple[str, dict]:
     """(the series' name, label -> value) from a CSV file of two columns: ``capture`` (a capture's
-    directory, as given to the batch, or its label) and the series value (its header names it,
+    directory, relative to the working directory or absolute, or its label) and the series value (its header names it,
     e.g. ``distance_m``). Captures it leaves out are not plotted.
 
     Raises:
@@ -82,7 +83,7 @@ def load_series(path, rows) -> tuple[str, dict]:
         if not line:
             continue
         capture = line[0].strip()
-        label = capture if capture in labels else by_directory.get(capture)
+        label = capture if capture in labels else by_directory.get(os.path.abspath(capture))
         if label is None:
             raise ReportInputError(f"--series {path} line {number}: capture {capture!r} is not in the batch")
         try:

@@ -385,7 +385,7 @@ def _add_report(commands) -> None:
                         "captures with error bars, and the pulls where the captures had truth files (docs/batch.md)")
     report.add_argument("--series", metavar="SERIES.csv", help="with --batch: plot against a value per capture "
                         "instead of the capture order; a CSV file with the header capture,NAME and one row per "
-                        "capture (its directory as given to the batch, or its label)")
+                        "capture (its directory, relative or absolute, or its label)")
     report.add_argument("--laws", metavar="LAWS.json", help="law checks to include (shadowfit laws)")
     report.add_argument("--truth", metavar="truth.json", help="the truth of a synthetic capture: adds truth and "
                         "pulls")
