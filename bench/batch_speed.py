@@ -136,8 +136,8 @@ def main(argv=None) -> int:
     print(f"machine: {machine['processor']}, {machine['cpus']} CPUs, {machine['platform']}, python {machine['python']}")
     print(f"{args.captures} captures of {NX} x {NY} px, one structure (rect light: radiance, size, albedo), "
           f"{' '.join(OPTIONS)}; each way with its own empty compilation cache")
-    print(f"| way | wall [s] | per capture [s] |")
-    print(f"|---|---|---|")
+    print("| way | wall [s] | per capture [s] |")
+    print("|---|---|---|")
     for row in rows:
         print(f"| {row['way']} | {row['wall_s']:.1f} | {row['per_capture_s']:.2f} |")
     print(f"speed-up: {sequential_s / batch_s:.2f}x; sequential: first run {per_capture[0]:.1f} s, later runs "

@@ -216,8 +216,8 @@ def fit_many(directories, outdir, options=None, workers=None, scheduler=None, cl
                 f"{active.scheduler.address}; dashboard: "
                 f"{dashboard or 'none (Dask serves one where bokeh is installed: pip install bokeh)'}")
             _run(active, todo, rows, outdir, meta, say, clock, allowed_failures)
-    for task in tasks:
-        batch_worker.remove_stale_temporaries(outdir / task.label)
+    for folder in [outdir] + [outdir / task.label for task in tasks]:  # what killed writers left
+        batch_worker.remove_stale_temporaries(folder)
     attempts = _attempts(outdir, run)
     for label, r in rows.items():
         if not r["resumed"] and r["status"] != "pending":

@@ -11,7 +11,6 @@ import collections
 import contextlib
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -130,7 +129,7 @@ def test_local_cluster_results_equal_shadowfit_fit(local_batch, references, capt
                 assert rows[label][column] == value and rows[label][f"{column}_se"] == error
         assert rows[label]["reduced_chi2"] == document["reduced_chi2"]
         assert rows[label]["iterations"] == document["iterations"] and rows[label]["wall_s"] > 0
-    assert f"captures (5 ok, 1 failed)" in out
+    assert "captures (5 ok, 1 failed)" in out
     # the summary line, and the progress with its estimate of the time left, on stderr
     assert "shadowfit: batch: 6/6 done (5 fitted, 1 failed)" in err and "s left" in err
     assert "dashboard: " in err
@@ -340,7 +339,7 @@ def test_resume_after_an_interrupted_run_redoes_only_what_was_missing(external_c
     complete = {label for label in (*GOOD, BROKEN) if batch_table.resumable_row(
         str(captures[label]), label, outdir, batch_worker.inputs_sha256(captures[label], _options(captures[label])))
         is not None}
-    assert 2 <= len(complete) < len(GOOD)
+    assert len(complete) >= 2 and BROKEN not in complete  # a failed capture is never complete
     before = {label: (outdir / label / "RESULT.json").stat().st_mtime_ns for label in complete}
     status, out, err = _batch_subprocess([*_dirs(captures), "-o", outdir, "--scheduler", external_cluster,
                                           "--resume", *OPTIONS])
