@@ -11,24 +11,28 @@ from render.shadow import occluded_polygon_irradiance, point_light_visibility, s
 from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, albedo_at, rectangle_corners
 
 
-# Default sides of the regular polygon that stands in for a disk light's shadow.
+# Sides of the regular polygon that stands in for a disk light's shadow when that
+# approximation is asked for (``disk_shadow_sides``); by default the shadow is exact.
 DISK_SHADOW_SIDES = 32
+# Sides of the polygon circumscribing a disk light whose cone the exact shadow clips to.
+DISK_COVER_SIDES = 4
 
 
-def irradiance(scene: Scene, points, disk_shadow_sides: int = DISK_SHADOW_SIDES) -> jnp.ndarray:
+def irradiance(scene: Scene, points, disk_shadow_sides: int | None = None) -> jnp.ndarray:
     """Irradiance E [W/m^2] on the receiver at world points, with exact shadows.
 
     Polygonal lights (rectangles, convex polygons) with opaque convex
     occluders are exact (see :mod:`render.shadow`); a point light's hard
-    shadow is exact; a disk light's shadow is subtracted as that of the
-    equal-area regular polygon of ``disk_shadow_sides`` sides, with the error
-    bounded by :func:`disk_shadow_error_bound`.
+    shadow is exact; a disk light's shadow is exact too, its occluded part
+    cut to the circle in closed form (:mod:`render.disk_shadow`).
 
     Args:
         scene: the scene; its receiver's normal orients every point.
         points: receiver points [m], shape (..., 3), in world coordinates.
-        disk_shadow_sides: sides of the polygon that stands in for a disk
-            light's shadow (static under jit).
+        disk_shadow_sides: None (exact disk shadows, the default), or the
+            sides of a regular polygon of the disk's area whose shadow is
+            subtracted instead (an approximation, for comparison; its error
+            is bounded by :func:`disk_shadow_error_bound`). Static under jit.
 
     Returns:
         E [W/m^2], shape points.shape[:-1], in the dtype of the inputs.
@@ -46,8 +50,12 @@ def irradiance(scene: Scene, points, disk_shadow_sides: int = DISK_SHADOW_SIDES)
         e = occluded_polygon_irradiance(centroid, light.vertices - centroid, light.radiance, flat, normal, occluders)
     elif isinstance(light, DiskLight):
         e = disk_irradiance(light.center, light.normal, light.radius, light.radiance, flat, normal)
-        if occluders:
-            inner, outer = _disk_polygons(light, disk_shadow_sides)
+        if occluders and disk_shadow_sides is None:
+            _, cover = _disk_polygons(light, DISK_COVER_SIDES)
+            e = subtract_shadows(e, light.center, cover, cover, light.radiance, flat, normal, occluders,
+                                 disk_radius=light.radius)
+        elif occluders:
+            inner, outer = _disk_polygons(light, int(disk_shadow_sides))
             e = subtract_shadows(e, light.center, inner, outer, light.radiance, flat, normal, occluders)
     elif isinstance(light, PointLight):
         e = point_irradiance(light.position, light.intensity, flat, normal)

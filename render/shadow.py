@@ -44,6 +44,7 @@ import numpy as np
 
 from render import polygon as poly
 from render import raytrace
+from render.disk_shadow import blocked_disk_value
 from render._soa import cross, dot
 from render.scene import BoxOccluder, PolygonOccluder, QuadOccluder, box_face_normals, box_faces, quad_vertices
 
@@ -305,7 +306,7 @@ def _contour_value(contour, normal):
     return poly.contour_sum_stacked(segments, normal)
 
 
-def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal, reach):
+def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal, reach, disk_radius=None):
     """Edge sum over the union of the blocked cones, as E / L [1], (C,).
 
     Args:
@@ -314,6 +315,10 @@ def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal
         points_t: chunk of points (3, C) [m].
         normal: receiver normal (3,).
         reach: (occluders, C) masks from :func:`reaches`.
+        disk_radius: None for a polygon light; for a disk light of this
+            radius [m] (centre ``light_center``), ``offsets`` is a polygon
+            circumscribing it, and each clipped contour is cut to the disk
+            exactly (:func:`render.disk_shadow.blocked_disk_value`).
     """
     dtype = points_t.dtype
     light_normal = poly.polygon_normal(offsets)
@@ -359,6 +364,18 @@ def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal
 
     first_free = m_count + k_count + 2
     owner = pieces.owner
+    if disk_radius is not None:
+        e1 = offsets[0] / jnp.sqrt(jnp.sum(offsets[0] * offsets[0]))
+        disk_center, disk_radius_rel = apex / unit, disk_radius / unit
+
+    def contour_value(contour, extra):
+        """The edge sum of a clipped contour (``extra`` slots appended by intersections)."""
+        if disk_radius is None:
+            return _contour_value(contour, normal)
+        # Only the piece's own edges, the light-plane chord, the horizon chord and the chords of
+        # other pieces can cross the disk; the chords of the circumscribed polygon's cone cannot.
+        arc_slots = list(range(m_count + 1)) + [first_free - 1] + list(range(first_free, first_free + extra))
+        return blocked_disk_value(*contour, arc_slots, disk_center, light_normal, e1, disk_radius_rel, normal)
 
     def clip_occluders(members):
         """Clipped pieces of the given occluders, stacked, and each piece's
@@ -386,7 +403,7 @@ def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal
                 other = combo[depth]
                 weight = weight * jnp.abs(weights[other])
                 contour = _clip_all(contour, own_m[other], own_b[other], first_free + (depth - 1) * (m_count + 1))
-            return -0.5 * weight * _contour_value(contour, normal)
+            return -0.5 * weight * contour_value(contour, extra)
 
         if len(combos) == 1:
             return term(jnp.asarray(combos[0]))
@@ -459,7 +476,7 @@ def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occlu
 
 
 def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, normal, occluders, chunk=CHUNK,
-                     cull=True):
+                     cull=True, disk_radius=None):
     """E = free - (irradiance of the blocked part of the polygon ``offsets``).
 
     Args:
@@ -473,6 +490,9 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
             default); False sends every point in front of the light through
             the clipping kernel with every occluder (for benchmarks: the
             result is the same up to rounding, and exactly 0 in umbra).
+        disk_radius: None for a polygon light; the radius [m] of a disk
+            light centred on ``center``, whose shadow is then exact; pass
+            ``offsets`` = ``cover_offsets`` = a polygon circumscribing it.
     """
     if not occluders:
         return free
@@ -499,7 +519,7 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
     reach = jnp.stack(reach)
 
     def kernel(rows):
-        return _blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows])
+        return _blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows], disk_radius)
 
     blocked = _chunked(need, kernel, chunk, points.dtype)
     return jnp.where(umbra, 0.0, jnp.maximum(free - radiance * blocked, 0.0))

@@ -39,6 +39,7 @@ def _x64_enabled():
 # their time is XLA compilation; measured on fresh clones) are collected first.
 LONGEST_FIRST = (
     "tests/render/test_shadows.py",
+    "tests/batch/test_batch.py",
     "tests/cli/test_demo.py",
     "tests/fit/test_fit_capture.py",
     "tests/fit/test_robustness.py",

@@ -41,6 +41,7 @@ References:
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 
 import jax
@@ -752,3 +753,121 @@ def assert_all_finite(tree, label: str = "") -> None:
             bad.append(f"{jax.tree_util.keystr(path)} = {arr.tolist()}")
     if bad:
         raise AssertionError((label + ": " if label else "") + "non-finite gradient leaves: " + "; ".join(bad))
+
+
+# ---------------------------------------------------------------------------
+# disk light behind a convex occluder: the blocked part by polar quadrature
+# ---------------------------------------------------------------------------
+
+
+def _clip_convex_2d(subject, clip):
+    """Sutherland-Hodgman: convex polygon ``subject`` (V, 2) cut to convex ccw ``clip`` (W, 2)."""
+    out = list(subject)
+    for a, b in zip(clip, np.roll(clip, -1, axis=0)):
+        e = b - a
+        inside = lambda p: e[0] * (p[1] - a[1]) - e[1] * (p[0] - a[0]) >= 0  # noqa: E731
+        points, out = out, []
+        for k, p in enumerate(points):
+            q = points[(k + 1) % len(points)]
+            if inside(p):
+                out.append(p)
+            if inside(p) != inside(q):
+                hp = e[0] * (p[1] - a[1]) - e[1] * (p[0] - a[0])
+                hq = e[0] * (q[1] - a[1]) - e[1] * (q[0] - a[0])
+                out.append(p + (hp / (hp - hq)) * (q - p))
+        if len(out) < 3:
+            return np.zeros((0, 2))
+    return np.array(out)
+
+
+def _ccw(polygon):
+    area = 0.5 * np.sum(polygon[:, 0] * np.roll(polygon[:, 1], -1) - polygon[:, 1] * np.roll(polygon[:, 0], -1))
+    return polygon[::-1] if area < 0 else polygon
+
+
+def disk_blocked_polar(center, light_normal, radius, occluders, x, normal, order: int = 160) -> float:
+    """E / L [1] of the part of a disk light that convex planar occluders hide from x (float64).
+
+    Independent of the renderer's contour integrals: each occluder's corners
+    (``occluders``: a list of (V, 3) vertex arrays) are projected from x onto the
+    light's plane (every corner must lie strictly between x and that plane); the
+    union of the projections is taken by inclusion-exclusion over their
+    intersections (convex polygons clipped in the plane), and the area integral of
+    max(cos theta_x, 0) cos theta_y / r^2 over each (polygon) n disk is done in
+    polar coordinates about the disk's centre: in the angle between breakpoints
+    (the polygon's corners and its edges' crossings with the circle), where the
+    radial limits are smooth, and in the radius between the limits, each by
+    Gauss-Legendre of ``order`` nodes.
+    """
+    c = np.asarray(center, np.float64)
+    n_l = np.asarray(light_normal, np.float64)
+    x = np.asarray(x, np.float64)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n_l[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n_l, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n_l, e1)
+    projected = []
+    for vertices in occluders:
+        polygon = []
+        for v in np.asarray(vertices, np.float64):
+            d = v - x
+            t = np.dot(n_l, c - x) / np.dot(n_l, d)
+            if not 0.0 < t:
+                raise ValueError("an occluder corner is not between the point and the light's plane")
+            q = x + t * d - c
+            polygon.append((np.dot(e1, q), np.dot(e2, q)))
+        projected.append(_ccw(np.array(polygon)))
+    total = 0.0
+    for size in range(1, len(projected) + 1):
+        for subset in itertools.combinations(range(len(projected)), size):
+            polygon = projected[subset[0]]
+            for other in subset[1:]:
+                if len(polygon):
+                    polygon = _clip_convex_2d(polygon, projected[other])
+            if len(polygon):
+                total += (1.0 if size % 2 else -1.0) * _disk_polygon_polar(c, e1, e2, n_l, radius, polygon, x,
+                                                                        np.asarray(normal, np.float64), order)
+    return total
+
+
+def _disk_polygon_polar(c, e1, e2, n_l, radius, polygon, x, n, order):
+    """The polar quadrature of :func:`disk_blocked_polar` for one ccw polygon (V, 2) in the plane."""
+    starts, ends = polygon, np.roll(polygon, -1, axis=0)
+    breaks = list(np.arctan2(polygon[:, 1], polygon[:, 0]))
+    for a, b in zip(starts, ends):
+        d = b - a
+        qa, qb, qc = d @ d, 2 * a @ d, a @ a - radius * radius
+        disc = qb * qb - 4 * qa * qc
+        if disc > 0:
+            for t in ((-qb - math.sqrt(disc)) / (2 * qa), (-qb + math.sqrt(disc)) / (2 * qa)):
+                if 0.0 <= t <= 1.0:
+                    p = a + t * d
+                    breaks.append(math.atan2(p[1], p[0]))
+    breaks = np.sort(np.mod(np.array(breaks), 2 * np.pi))
+    breaks = np.concatenate([breaks, [breaks[0] + 2 * np.pi]])
+    nodes, weights = np.polynomial.legendre.leggauss(order)
+    total = 0.0
+    for lo, hi in zip(breaks[:-1], breaks[1:]):
+        if hi - lo <= 0:
+            continue
+        phi = 0.5 * (hi + lo) + 0.5 * (hi - lo) * nodes
+        u = np.stack([np.cos(phi), np.sin(phi)], axis=-1)  # (order, 2)
+        rho_lo, rho_hi = np.zeros(order), np.full(order, float(radius))
+        for a, b in zip(starts, ends):
+            e = b - a
+            eu = e[0] * u[:, 1] - e[1] * u[:, 0]  # cross(e, u)
+            ea = e[0] * a[1] - e[1] * a[0]  # cross(e, a)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                limit = ea / eu
+            rho_lo = np.where(eu > 0, np.maximum(rho_lo, limit), rho_lo)
+            rho_hi = np.where(eu < 0, np.minimum(rho_hi, limit), rho_hi)
+            rho_hi = np.where((eu == 0) & (ea > 0), -1.0, rho_hi)
+        span = np.maximum(rho_hi - rho_lo, 0.0)  # (order,) radial extent at each angle node
+        rho = 0.5 * (rho_hi + rho_lo)[:, None] + 0.5 * span[:, None] * nodes[None, :]  # (angle, radius)
+        y = c + rho[..., None] * (u[:, None, 0, None] * e1 + u[:, None, 1, None] * e2)
+        d = y - x
+        r2 = np.sum(d * d, axis=-1)
+        f = np.maximum(d @ n, 0.0) * (-(d @ n_l)) / (r2 * r2)
+        inner = 0.5 * span * np.sum(weights * f * rho, axis=-1)
+        total += 0.5 * (hi - lo) * np.sum(weights * inner)
+    return total

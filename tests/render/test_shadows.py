@@ -10,7 +10,6 @@ closed forms in test_montecarlo.py.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -87,23 +86,17 @@ def test_exact_agrees_with_stratified_monte_carlo(name):
     assert np.all(np.abs(e - mean) <= 4 * sigma), np.max(np.abs(e - mean) / sigma)
 
 
-def test_disk_light_shadow_within_stated_bound():
-    """A disk's shadow (equal-area polygon) is within its stated bound plus
-    the Monte Carlo band, and the bound is a small fraction of E."""
+def test_disk_light_shadow_against_monte_carlo():
+    """A disk's exact shadow (render.disk_shadow) agrees with stratified Monte Carlo within 4
+    sigma on penumbra points (its polygon approximation: tests/render/test_disk_shadow.py)."""
     scene = examples.disk_light_blocker()
     points = penumbra_points(scene, 6)
     e = np.asarray(exact(scene, points))
-    bound = np.asarray(render.disk_shadow_error_bound(scene, points))
     runs = np.stack([np.asarray(irradiance_mc(scene, points, "stratified", 4096, jax.random.key(seed)))
                      for seed in range(32)])
     mean, sigma = runs.mean(axis=0), runs.std(axis=0, ddof=1) / np.sqrt(len(runs))
-    assert np.all(np.abs(e - mean) <= bound + 4 * sigma)
-    free = np.asarray(exact(unoccluded(scene), points))
-    assert np.all(bound < 0.02 * free)
-    # The error itself is far below the bound: doubling the sides changes E little.
-    finer_render = jax.jit(functools.partial(render.irradiance, disk_shadow_sides=2 * render.DISK_SHADOW_SIDES))
-    finer = np.asarray(finer_render(scene, points))
-    assert np.all(np.abs(finer - e) < 0.1 * bound)
+    assert np.all(sigma > 0)
+    assert np.all(np.abs(e - mean) <= 4 * sigma), np.max(np.abs(e - mean) / sigma)
 
 
 # --- Monte Carlo on the penumbra, against the exact estimator -------------------------
