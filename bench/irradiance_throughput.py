@@ -58,10 +58,8 @@ def grid_points(n: int, dtype, receiver):
     return receiver_points(receiver, s, t)
 
 
-def measure(kind: str, n: int, dtype, repeats: int) -> dict:
-    scene = make_scene(kind, dtype)
-    points = grid_points(n, dtype, scene.receiver)
-    fn = jax.jit(render.irradiance)
+def timed(fn, scene, points, repeats: int) -> tuple[float, list]:
+    """(compile seconds, warm seconds of each of ``repeats`` runs) of a jitted fn(scene, points)."""
     t0 = time.perf_counter()
     compiled = fn.lower(scene, points).compile()
     compile_s = time.perf_counter() - t0
@@ -71,6 +69,13 @@ def measure(kind: str, n: int, dtype, repeats: int) -> dict:
         t0 = time.perf_counter()
         compiled(scene, points).block_until_ready()
         times.append(time.perf_counter() - t0)
+    return compile_s, times
+
+
+def measure(kind: str, n: int, dtype, repeats: int) -> dict:
+    scene = make_scene(kind, dtype)
+    points = grid_points(n, dtype, scene.receiver)
+    compile_s, times = timed(jax.jit(render.irradiance), scene, points, repeats)
     median = statistics.median(times)
     return {
         "light": kind, "grid": n, "dtype": jnp.dtype(dtype).name, "points": n * n,
@@ -92,16 +97,8 @@ def disk_shadow_rows(repeats: int, reference_points: int) -> tuple[list, dict]:
         s, t = jnp.meshgrid(centres, centres)
         points = jnp.stack([s.ravel(), t.ravel(), jnp.zeros_like(s.ravel())], axis=-1)
         for label, sides in (("exact", None), ("32-gon", 32)):
-            fn = jax.jit(functools.partial(render.irradiance, disk_shadow_sides=sides))
-            t0 = time.perf_counter()
-            compiled = fn.lower(scene, points).compile()
-            compile_s = time.perf_counter() - t0
-            compiled(scene, points).block_until_ready()
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                compiled(scene, points).block_until_ready()
-                times.append(time.perf_counter() - t0)
+            compile_s, times = timed(jax.jit(functools.partial(render.irradiance, disk_shadow_sides=sides)), scene,
+                                     points, repeats)
             median = statistics.median(times)
             rows.append({"case": f"disk + blocker, {label}", "dtype": jnp.dtype(dtype).name, "points": 512 * 512,
                          "compile_s": compile_s, "median_s": median, "points_per_s": 512 * 512 / median})

@@ -79,7 +79,8 @@ def _disk_polygons(light: DiskLight, sides: int):
     ring = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
     equal_area = light.radius * np.sqrt(2 * np.pi / (sides * np.sin(2 * np.pi / sides)))
     circumscribed = light.radius / np.cos(np.pi / sides)
-    return equal_area * ring, circumscribed * ring
+    dtype = light.radius.dtype
+    return (equal_area * ring).astype(dtype), (circumscribed * ring).astype(dtype)
 
 
 def disk_shadow_error_bound(scene: Scene, points, sides: int = DISK_SHADOW_SIDES) -> jnp.ndarray:

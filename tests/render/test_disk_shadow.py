@@ -155,3 +155,20 @@ def test_gradients_against_finite_differences():
         scale = np.max(np.abs(numeric)) + 1e-3 * float(np.max(np.asarray(fn(flat))))
         assert np.all(np.isfinite(analytic[:, k]))
         np.testing.assert_allclose(analytic[:, k], numeric, rtol=0, atol=2e-6 * scale, err_msg=f"parameter {k}")
+
+
+def test_float32_values_and_gradients():
+    """In float32 the exact disk shadow stays float32, within 1e-4 of float64 on penumbra points
+    (relative to E_free), with finite gradients."""
+    scene = examples.disk_light_blocker()
+    points, e, free = penumbra(scene, 50, seed=6)
+    scene32 = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), scene)
+    e32 = exact(scene32, jnp.asarray(points, jnp.float32))
+    assert e32.dtype == jnp.float32
+    assert np.max(np.abs(np.asarray(e32, np.float64) - e) / free) < 1e-4
+    def total(radius, center):
+        light = dataclasses.replace(scene32.light, radius=radius, center=center)
+        return jnp.sum(render.irradiance(dataclasses.replace(scene32, light=light), jnp.asarray(points, jnp.float32)))
+
+    leaves = jax.jit(jax.grad(total, argnums=(0, 1)))(scene32.light.radius, scene32.light.center)
+    assert all(leaf.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(leaf))) for leaf in leaves)
