@@ -49,6 +49,21 @@ FAR_FIELD_ORDER = 5
 _FAR_BARY, _FAR_WEIGHTS = quadrature.triangle_conical_product(FAR_FIELD_ORDER)
 
 
+def _power_of_two_scaled(a, b):
+    """(a, b) times the power of two that brings their largest component into [0.5, 1).
+
+    The edge terms depend only on the directions of a and b, so the scaling changes
+    nothing but the range: exact (no rounding) for normal numbers, with a gradient
+    that is exactly the unscaled one (the factor is locally constant), and products
+    such as (a . b)^2 of a tiny segment no longer underflow in float32 (whose
+    tangents would divide by that zero).
+    """
+    largest = jnp.maximum(jnp.max(jnp.abs(a), axis=0), jnp.max(jnp.abs(b), axis=0))
+    _, exponent = jnp.frexp(jnp.where(largest > 0, largest, 1.0))
+    factor = jnp.ldexp(jnp.ones_like(largest), -exponent)
+    return a * factor, b * factor
+
+
 def edge_integral(a, b, normal):
     """Contour integral of n . (v x dv) / |v|^2 along the segment a -> b.
 
@@ -61,6 +76,7 @@ def edge_integral(a, b, normal):
         n . (a x b) * theta / |a x b| [1], shape (...); 0 for a degenerate
         segment and for a segment through the receiver point.
     """
+    a, b = _power_of_two_scaled(a, b)
     c = cross(a, b)
     s = dot(c, c)  # |a x b|^2 = |a|^2 |b|^2 sin^2(theta)
     d = dot(a, b)  # |a| |b| cos(theta)
@@ -105,6 +121,7 @@ def edge_split(a, b, normal):
     Returns:
         (W, R) [1], each of shape (...).
     """
+    a, b = _power_of_two_scaled(a, b)
     za = dot(a, normal)
     zb = dot(b, normal)
     a_p = a - along(za, normal)
