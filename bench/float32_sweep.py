@@ -37,20 +37,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import render  # noqa: E402
-from tests.render.random_scenes import random_case  # noqa: E402
-
-
-def evaluate(scene, points):
-    """(E, [dE/dsize, dE/dcenter, dE/d occluder centre]) at the points, forward mode."""
-    def irradiance(size, center, occluder_center):
-        light = dataclasses.replace(scene.light, size=size, center=center)
-        occluders = tuple(dataclasses.replace(o, center=occluder_center) for o in scene.occluders)
-        return render.irradiance(dataclasses.replace(scene, light=light, occluders=occluders), points)
-
-    occluder_center = scene.occluders[0].center if scene.occluders else jnp.zeros(3, points.dtype)
-    args = (scene.light.size, scene.light.center, occluder_center)
-    columns = jax.jacfwd(irradiance, argnums=(0, 1, 2))(*args)
-    return irradiance(*args), columns
+from tests.render.random_scenes import irradiance_and_jacobian, random_case  # noqa: E402
 
 
 def main() -> None:
@@ -60,7 +47,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench/results/float32_sweep.json")
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
-    run = jax.jit(evaluate)
+    run = jax.jit(irradiance_and_jacobian)
     free_run = jax.jit(lambda scene, points: render.irradiance(dataclasses.replace(scene, occluders=()), points))
     stats: dict[str, dict[str, list]] = {}
     nonfinite_values = nonfinite_gradients = entries = 0

@@ -3,8 +3,13 @@ tests/render/test_float32_sweep.py draw them the same way."""
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+import render
 
 from render.scene import QuadOccluder, RectLight, Scene, default_receiver
 
@@ -57,3 +62,15 @@ def random_case(rng, occluded: bool):
     if occluded:
         regimes.append("occluded (a quad blocker)")
     return Scene(light, default_receiver(jnp.float64), occluders), points, regimes
+
+
+def irradiance_and_jacobian(scene, points):
+    """(E, (dE/dsize, dE/dcenter, dE/d occluder centre)) at the points, forward mode as the fits take it."""
+    def irradiance(size, center, occluder_center):
+        light = dataclasses.replace(scene.light, size=size, center=center)
+        occluders = tuple(dataclasses.replace(o, center=occluder_center) for o in scene.occluders)
+        return render.irradiance(dataclasses.replace(scene, light=light, occluders=occluders), points)
+
+    occluder_center = scene.occluders[0].center if scene.occluders else jnp.zeros(3, points.dtype)
+    args = (scene.light.size, scene.light.center, occluder_center)
+    return irradiance(*args), jax.jacfwd(irradiance, argnums=(0, 1, 2))(*args)

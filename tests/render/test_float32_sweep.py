@@ -5,30 +5,16 @@ is measured by bench/float32_sweep.py (README, Rendering)."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-import render
-from tests.render.random_scenes import random_case
-
-
-def _irradiance_and_jacobian(scene, points):
-    def irradiance(size, center, occluder_center):
-        light = dataclasses.replace(scene.light, size=size, center=center)
-        occluders = tuple(dataclasses.replace(o, center=occluder_center) for o in scene.occluders)
-        return render.irradiance(dataclasses.replace(scene, light=light, occluders=occluders), points)
-
-    occluder_center = scene.occluders[0].center if scene.occluders else jnp.zeros(3, points.dtype)
-    args = (scene.light.size, scene.light.center, occluder_center)
-    return irradiance(*args), jax.jacfwd(irradiance, argnums=(0, 1, 2))(*args)
+from tests.render.random_scenes import irradiance_and_jacobian, random_case
 
 
 def test_float32_values_and_gradients_finite_on_random_hard_scenes():
     rng = np.random.default_rng(11)
-    run = jax.jit(_irradiance_and_jacobian)
+    run = jax.jit(irradiance_and_jacobian)
     bad = []
     for k in range(60):
         scene, points, regimes = random_case(rng, occluded=bool(k % 2))
