@@ -7,8 +7,16 @@ The file is a little-endian TIFF (TIFF 6.0) laid out as
 IFD0 is the raw image itself (NewSubFileType 0, PhotometricInterpretation
 32803 = CFA), stored as one strip of little-endian uint16 samples, row-major.
 Every tag LibRaw reads for a DNG is written (the list, with types and values,
-is in ``docs/dng.md``). Nothing nondeterministic (no timestamp) is written:
-the same mosaic and metadata always give the same bytes.
+is in ``docs/dng.md``). Nothing nondeterministic (no clock) is read: the same
+mosaic and metadata always give the same bytes; a date is written only when
+``metadata.datetime_original`` gives one.
+
+The EXIF IFD holds ExposureTime and ISOSpeedRatings, and optionally the tags
+a real camera writes beside them (FNumber, ExposureProgram, DateTimeOriginal,
+FocalLength, the focal-plane resolution, BodySerialNumber, LensModel, with
+ExifVersion "0232" whenever any is set). A real Make/Model is allowed: LibRaw
+then fills ``rgb_xyz_matrix`` from its table for that camera, and nothing
+else it reports changes (docs/dng.md).
 
 LibRaw refuses frames smaller than 22 x 22 px (``LibRawFileUnsupportedError``);
 the encoder writes them, but a loader built on rawpy cannot read them back.
@@ -16,12 +24,15 @@ the encoder writes them, but a loader built on rawpy cannot read them back.
 References:
     TIFF Revision 6.0, Adobe, 1992 (header, IFD, field types).
     Digital Negative (DNG) Specification 1.4.0.0, Adobe, 2012 (DNG tags).
-    Exif 2.3, CIPA DC-008 (ExposureTime, ISOSpeedRatings, LightSource codes).
+    Exif 2.32, CIPA DC-008-2019 (EXIF IFD tags and types, LightSource and
+        ExposureProgram codes, FocalPlaneResolutionUnit 2 = inch, 3 = cm).
+    TIFF/EP, ISO 12234-2:2001 (DateTime in IFD0, CFAPattern).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import fractions
 import math
 import os
@@ -35,12 +46,13 @@ ASCII = 2
 SHORT = 3
 LONG = 4
 RATIONAL = 5
+UNDEFINED = 7
 SRATIONAL = 10
 
-_TYPE_FORMAT = {BYTE: "B", SHORT: "H", LONG: "I", RATIONAL: "II", SRATIONAL: "ii"}
-_TYPE_SIZE = {BYTE: 1, ASCII: 1, SHORT: 2, LONG: 4, RATIONAL: 8, SRATIONAL: 8}
+_TYPE_FORMAT = {BYTE: "B", UNDEFINED: "B", SHORT: "H", LONG: "I", RATIONAL: "II", SRATIONAL: "ii"}
+_TYPE_SIZE = {BYTE: 1, ASCII: 1, SHORT: 2, LONG: 4, RATIONAL: 8, UNDEFINED: 1, SRATIONAL: 8}
 
-# Tag numbers (TIFF 6.0, TIFF/EP, Exif 2.3, DNG 1.4).
+# Tag numbers (TIFF 6.0, TIFF/EP, Exif 2.32, DNG 1.4).
 TAG_NEW_SUBFILE_TYPE = 254
 TAG_IMAGE_WIDTH = 256
 TAG_IMAGE_LENGTH = 257
@@ -56,11 +68,23 @@ TAG_ROWS_PER_STRIP = 278
 TAG_STRIP_BYTE_COUNTS = 279
 TAG_PLANAR_CONFIGURATION = 284
 TAG_SOFTWARE = 305
+TAG_DATE_TIME = 306
 TAG_CFA_REPEAT_PATTERN_DIM = 33421
 TAG_CFA_PATTERN = 33422
 TAG_EXPOSURE_TIME = 33434
+TAG_F_NUMBER = 33437
 TAG_EXIF_IFD = 34665
-TAG_ISO_SPEED_RATINGS = 34855
+TAG_EXPOSURE_PROGRAM = 34850
+TAG_ISO_SPEED_RATINGS = 34855  # PhotographicSensitivity in Exif 2.3 and later
+TAG_EXIF_VERSION = 36864
+TAG_DATE_TIME_ORIGINAL = 36867
+TAG_DATE_TIME_DIGITIZED = 36868
+TAG_FOCAL_LENGTH = 37386
+TAG_FOCAL_PLANE_X_RESOLUTION = 41486
+TAG_FOCAL_PLANE_Y_RESOLUTION = 41487
+TAG_FOCAL_PLANE_RESOLUTION_UNIT = 41488
+TAG_BODY_SERIAL_NUMBER = 42033
+TAG_LENS_MODEL = 42036
 TAG_DNG_VERSION = 50706
 TAG_DNG_BACKWARD_VERSION = 50707
 TAG_UNIQUE_CAMERA_MODEL = 50708
@@ -94,6 +118,18 @@ MAX_LONG = 2**32 - 1
 MAX_SLONG = 2**31 - 1
 WORD = 2  # B, TIFF 6.0 requires values to start on a word boundary
 
+EXIF_VERSION = b"0232"  # Exif 2.32, UNDEFINED x4, written with any of the optional EXIF tags
+EXIF_DATETIME_FORMAT = "%Y:%m:%d %H:%M:%S"  # 19 characters + NUL
+ISO_DATETIME_FORMAT = "%Y-%m-%dT%H:%M:%S"  # DngMetadata.datetime_original
+MM_PER_M = 1000
+# FocalPlaneResolutionUnit (Exif 2.32: 2 = inch, 3 = centimetre; TIFF/EP's
+# 4 = mm and 5 = um are not Exif values) and the length of each unit [m].
+FOCAL_PLANE_UNIT_CODES = {"inch": 2, "cm": 3}
+FOCAL_PLANE_UNIT_M = {"inch": 0.0254, "cm": 0.01}
+# Exif ExposureProgram: 0 not defined, 1 manual, 2 normal program, 3 aperture
+# priority, 4 shutter priority, 5 creative, 6 action, 7 portrait, 8 landscape.
+EXPOSURE_PROGRAMS = range(0, 9)
+
 # CFAPattern colour codes (TIFF/EP): 0 = red, 1 = green, 2 = blue.
 CFA_COLOR_CODES = {"R": 0, "G": 1, "B": 2}
 CFA_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
@@ -122,6 +158,30 @@ class DngMetadata:
         calibration_illuminant1: Exif LightSource code of color_matrix1
             (21 = D65, 17 = Standard light A).
         bits_per_sample: container bits per sample, always 16.
+        f_number: aperture N = f / D [1], > 0 (FNumber), or None to leave
+            the tag out.
+        focal_length_m: lens focal length f [m], > 0 (FocalLength, written in
+            mm), or None.
+        datetime_original: when the frame was taken, "YYYY-MM-DDTHH:MM:SS"
+            (camera-local time, no zone), or None. Written as IFD0 DateTime
+            and EXIF DateTimeOriginal and DateTimeDigitized,
+            "YYYY:MM:DD HH:MM:SS".
+        exposure_program: Exif ExposureProgram code (1 = manual), 0..8, or None.
+        focal_plane_resolution_px_per_m: pixels per metre on the sensor
+            (x, y) [px/m], i.e. 1 / pixel pitch, or None. Written as
+            FocalPlaneX/YResolution in ``focal_plane_resolution_unit``.
+        focal_plane_resolution_unit: "cm" (Exif code 3, as Nikon writes) or
+            "inch" (code 2, as Canon writes).
+        body_serial_number: camera body serial number, ASCII, or None.
+        lens_model: lens model name, ASCII, or None.
+
+    The fields from ``f_number`` on default to None (tag not written;
+    ``focal_plane_resolution_unit`` counts only with a resolution): a record
+    that sets none of them gives the same bytes as before they existed.
+    Setting any of them also writes ExifVersion "0232".
+    ``exposure_time_s`` may be a ``fractions.Fraction``: it is written as
+    that ratio where numerator and denominator fit 32 bits (a float gives the
+    nearest such ratio, 1/250 -> 1/250).
     """
 
     cfa_pattern: str
@@ -136,6 +196,14 @@ class DngMetadata:
     unique_camera_model: str = "shadowfit synthetic"
     calibration_illuminant1: int = 21
     bits_per_sample: int = CONTAINER_BITS
+    f_number: float | None = None
+    focal_length_m: float | None = None
+    datetime_original: str | None = None
+    exposure_program: int | None = None
+    focal_plane_resolution_px_per_m: tuple | None = None
+    focal_plane_resolution_unit: str = "cm"
+    body_serial_number: str | None = None
+    lens_model: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,10 +236,7 @@ def encode_dng(mosaic: np.ndarray, metadata: DngMetadata) -> bytes:
     height, width = mosaic.shape
     pixels = np.ascontiguousarray(mosaic, dtype="<u2").tobytes()
 
-    exif_entries = [
-        _entry(TAG_EXPOSURE_TIME, RATIONAL, [_rational(float(metadata.exposure_time_s), signed=False)]),
-        _entry(TAG_ISO_SPEED_RATINGS, SHORT, [metadata.iso]),
-    ]
+    exif_entries = _exif_entries(metadata)
     ifd0_offset = 8
     # StripOffsets and the EXIF pointer are LONGs, so the sizes do not
     # depend on their values: lay out with zeros, then fill them in.
@@ -233,6 +298,7 @@ def _ifd0_entries(height, width, metadata, strip_offset, exif_offset, strip_byte
         _entry(TAG_STRIP_BYTE_COUNTS, LONG, [strip_bytes]),
         _entry(TAG_PLANAR_CONFIGURATION, SHORT, [PLANAR_CHUNKY]),
         _ascii(TAG_SOFTWARE, SOFTWARE),
+        *_optional_ascii(TAG_DATE_TIME, _exif_datetime(metadata.datetime_original)),
         _entry(TAG_CFA_REPEAT_PATTERN_DIM, SHORT, [2, 2]),
         _entry(TAG_CFA_PATTERN, BYTE, colors),
         _entry(TAG_EXIF_IFD, LONG, [exif_offset]),
@@ -261,6 +327,50 @@ def _ifd0_entries(height, width, metadata, strip_offset, exif_offset, strip_byte
         _entry(TAG_ACTIVE_AREA, LONG, [0, 0, height, width]),
     ]
     return entries
+
+
+def _exif_entries(metadata):
+    """EXIF IFD entries: ExposureTime and ISOSpeedRatings, then the optional camera tags."""
+    m = metadata
+    entries = [
+        _entry(TAG_EXPOSURE_TIME, RATIONAL, [_rational(m.exposure_time_s, signed=False)]),
+        _entry(TAG_ISO_SPEED_RATINGS, SHORT, [m.iso]),
+    ]
+    optional = []
+    if m.f_number is not None:
+        optional.append(_entry(TAG_F_NUMBER, RATIONAL, [_rational(float(m.f_number), signed=False)]))
+    if m.exposure_program is not None:
+        optional.append(_entry(TAG_EXPOSURE_PROGRAM, SHORT, [m.exposure_program]))
+    date = _exif_datetime(m.datetime_original)
+    optional += _optional_ascii(TAG_DATE_TIME_ORIGINAL, date) + _optional_ascii(TAG_DATE_TIME_DIGITIZED, date)
+    if m.focal_length_m is not None:
+        focal_length_mm = float(m.focal_length_m) * MM_PER_M
+        optional.append(_entry(TAG_FOCAL_LENGTH, RATIONAL, [_rational(focal_length_mm, signed=False)]))
+    if m.focal_plane_resolution_px_per_m is not None:
+        unit = m.focal_plane_resolution_unit
+        per_unit = [float(v) * FOCAL_PLANE_UNIT_M[unit] for v in m.focal_plane_resolution_px_per_m]
+        optional += [
+            _entry(TAG_FOCAL_PLANE_X_RESOLUTION, RATIONAL, [_rational(per_unit[0], signed=False)]),
+            _entry(TAG_FOCAL_PLANE_Y_RESOLUTION, RATIONAL, [_rational(per_unit[1], signed=False)]),
+            _entry(TAG_FOCAL_PLANE_RESOLUTION_UNIT, SHORT, [FOCAL_PLANE_UNIT_CODES[unit]]),
+        ]
+    optional += _optional_ascii(TAG_BODY_SERIAL_NUMBER, m.body_serial_number)
+    optional += _optional_ascii(TAG_LENS_MODEL, m.lens_model)
+    if optional:
+        optional.append(_entry(TAG_EXIF_VERSION, UNDEFINED, list(EXIF_VERSION)))
+    return entries + optional
+
+
+def _exif_datetime(text):
+    """ "YYYY-MM-DDTHH:MM:SS" as Exif's "YYYY:MM:DD HH:MM:SS" (None stays None)."""
+    if text is None:
+        return None
+    return datetime.datetime.strptime(text, ISO_DATETIME_FORMAT).strftime(EXIF_DATETIME_FORMAT)
+
+
+def _optional_ascii(tag, text):
+    """[the ASCII entry] for a string, [] for None."""
+    return [] if text is None else [_ascii(tag, text)]
 
 
 def _entry(tag, field_type, values):
@@ -311,9 +421,13 @@ def _rational(value, *, signed):
     """(numerator, denominator) closest to ``value`` within the 32-bit range.
 
     1/125 gives (1, 125) exactly: the nearest fraction to a float that came
-    from a simple ratio is that ratio.
+    from a simple ratio is that ratio. A ``fractions.Fraction`` whose terms
+    fit is written as it is.
     """
     bound = MAX_SLONG if signed else MAX_LONG
+    if isinstance(value, fractions.Fraction) and abs(value.numerator) <= bound and value.denominator <= bound:
+        return value.numerator, value.denominator
+    value = float(value)
     max_denominator = max(1, int((bound - 1) // max(abs(value), 1.0)))
     fraction = fractions.Fraction(value).limit_denominator(max_denominator)
     return fraction.numerator, fraction.denominator
@@ -370,9 +484,54 @@ def _check_metadata(metadata):
         if not 0 < value <= 1 or _rational(value, signed=False)[0] == 0:
             raise ValueError(f"metadata.as_shot_neutral entries must be in (0, 1], got {value}")
     for name in ("make", "model", "unique_camera_model"):
-        text = getattr(m, name)
-        if not isinstance(text, str) or not text or not text.isascii() or "\0" in text:
-            raise ValueError(f"metadata.{name} must be a non-empty ASCII string without NUL, got {text!r}")
+        _check_ascii(f"metadata.{name}", getattr(m, name))
+    _check_camera_fields(m)
+
+
+def _check_camera_fields(m):
+    """Raise ValueError naming the first out-of-range optional camera field of ``m``."""
+    for name, unit in (("f_number", "1"), ("focal_length_m", "m")):
+        value = getattr(m, name)
+        if value is None:
+            continue
+        number = _real(f"metadata.{name}", value, unit)
+        scale = MM_PER_M if name == "focal_length_m" else 1
+        if not number > 0 or number * scale >= MAX_LONG or _rational(number * scale, signed=False)[0] == 0:
+            raise ValueError(f"metadata.{name} must be > 0 [{unit}] and fit an Exif RATIONAL, got {number}")
+    if m.datetime_original is not None:
+        text = m.datetime_original
+        try:
+            ok = isinstance(text, str) and _reformat(text) == text
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(f"metadata.datetime_original must be \"YYYY-MM-DDTHH:MM:SS\", got {text!r}")
+    if m.exposure_program is not None:
+        _check_int("metadata.exposure_program", m.exposure_program, EXPOSURE_PROGRAMS.start,
+                   EXPOSURE_PROGRAMS.stop - 1, "(Exif ExposureProgram)")
+    if m.focal_plane_resolution_unit not in FOCAL_PLANE_UNIT_CODES:
+        raise ValueError(f"metadata.focal_plane_resolution_unit must be one of {tuple(FOCAL_PLANE_UNIT_CODES)}, "
+                         f"got {m.focal_plane_resolution_unit!r}")
+    if m.focal_plane_resolution_px_per_m is not None:
+        for value in _reals("metadata.focal_plane_resolution_px_per_m", m.focal_plane_resolution_px_per_m, 2):
+            per_unit = value * FOCAL_PLANE_UNIT_M[m.focal_plane_resolution_unit]
+            if not value > 0 or per_unit >= MAX_LONG or _rational(per_unit, signed=False)[0] == 0:
+                raise ValueError(f"metadata.focal_plane_resolution_px_per_m entries must be > 0 px/m and fit an "
+                                 f"Exif RATIONAL, got {value}")
+    for name in ("body_serial_number", "lens_model"):
+        if getattr(m, name) is not None:
+            _check_ascii(f"metadata.{name}", getattr(m, name))
+
+
+def _reformat(text):
+    """``text`` parsed as "YYYY-MM-DDTHH:MM:SS" and written back (ValueError if it does not parse)."""
+    return datetime.datetime.strptime(text, ISO_DATETIME_FORMAT).strftime(ISO_DATETIME_FORMAT)
+
+
+def _check_ascii(name, text):
+    """Raise ValueError unless ``text`` is a non-empty ASCII string without NUL."""
+    if not isinstance(text, str) or not text or not text.isascii() or "\0" in text:
+        raise ValueError(f"{name} must be a non-empty ASCII string without NUL, got {text!r}")
 
 
 def _check_int(name, value, low, high, unit):

@@ -13,15 +13,27 @@ written down in docs/dng.md:
   color_matrix (rgb_cam) and daylight_whitebalance (pre_mul) instead, via
   dcraw's cam_xyz_coeff with the sRGB primaries.
 * Truncated files raise rawpy.LibRawIOError (a LibRawFatalError).
+* A real Make/Model (Nikon D5100, Canon EOS 5D Mark III, ...) changes only
+  rgb_xyz_matrix (that camera's table entry): mosaic, levels, CFA, sizes,
+  rgb_cam, white balances and the developed image stay those of our make.
+* The optional camera tags (FNumber, FocalLength, DateTimeOriginal, ...)
+  have their Exif types as exifread and tifffile read them, and LibRaw reads
+  aperture, focal length, timestamp and lens model from them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import datetime
+import fractions
+import hashlib
 import io
 import itertools
 import struct
 
+import exifread
+from exifread.tags.fields import FieldType
+from exifread.utils import Ratio
 import numpy as np
 import pytest
 import rawpy
@@ -45,6 +57,20 @@ XYZ_FROM_SRGB = np.array(
 )
 FLOAT32_REL = 1e-6  # relative tolerance for values LibRaw keeps in float32
 LIBRAW_MIN_SIZE = 22  # px, LibRaw rejects smaller frames
+# SHA-256 of index_mosaic() with make_metadata() (and one variant), computed with the encoder as
+# it was before the optional camera fields existed: their defaults must keep these bytes.
+DEFAULT_SHA256 = "3a4147df041cd0138d65e9db0ee808f150b716975f85a1ade2157bb3144db982"
+NIKON_SHA256 = "93b70467bfca68d346b61e186e00f77931e5e750938cbffe1720b06fc70dcc49"
+# Cameras LibRaw has a table entry for, by make and model as the camera writes them.
+REAL_CAMERAS = [
+    ("NIKON CORPORATION", "NIKON D5100"),
+    ("Nikon", "D5100"),
+    ("Canon", "Canon EOS 5D Mark III"),
+    ("SONY", "ILCE-7M3"),
+    ("FUJIFILM", "X-T3"),
+    ("OLYMPUS CORPORATION", "E-M1MarkII"),
+    ("Phase One", "IQ180"),
+]
 
 
 def make_metadata(**changes) -> DngMetadata:
@@ -59,6 +85,30 @@ def make_metadata(**changes) -> DngMetadata:
         as_shot_neutral=AS_SHOT_NEUTRAL,
     )
     return dataclasses.replace(base, **changes)
+
+
+def camera_metadata(**changes) -> DngMetadata:
+    """make_metadata() with the EXIF tags a real camera (here a Nikon D5100) writes."""
+    base = make_metadata(
+        make="NIKON CORPORATION",
+        model="NIKON D5100",
+        unique_camera_model="Nikon D5100",
+        exposure_time_s=fractions.Fraction(1, 250),
+        iso=800,
+        f_number=2.8,
+        focal_length_m=0.035,
+        datetime_original="2024-05-17T14:03:27",
+        exposure_program=1,
+        focal_plane_resolution_px_per_m=(204918.0, 204918.0),  # 4.88 um pitch
+        body_serial_number="6012345",
+        lens_model="AF-S DX Nikkor 35mm f/1.8G",
+    )
+    return dataclasses.replace(base, **changes)
+
+
+def index_mosaic(shape=(64, 96)) -> np.ndarray:
+    """A fixed 14-bit mosaic that does not depend on a random generator's version."""
+    return (np.arange(shape[0] * shape[1], dtype=np.int64) * 7919 % 16384).astype(np.uint16).reshape(shape)
 
 
 def random_mosaic(shape, white_level, seed=0) -> np.ndarray:
@@ -217,6 +267,139 @@ def test_color_matrix1_reaches_rgb_cam_not_rgb_xyz_matrix(tmp_path, matrix, illu
     np.testing.assert_allclose(decoded["daylight_whitebalance"][:3], 1 / row_sums, rtol=FLOAT32_REL)
 
 
+# --- the EXIF tags of a real camera --------------------------------------------
+
+
+def test_camera_tags_have_their_exif_ids_types_and_counts():
+    metadata = camera_metadata()
+    data = encode_dng(index_mosaic(), metadata)
+    ifd0 = ifd_entries(data, 8)
+    assert (306, 2, 20) in [(tag, field_type, count) for tag, field_type, count, _ in ifd0]  # DateTime ASCII
+    (exif_offset,) = struct.unpack("<I", dict((e[0], e[3]) for e in ifd0)[34665])
+    exif = ifd_entries(data, exif_offset)
+    serial, lens = len(metadata.body_serial_number) + 1, len(metadata.lens_model) + 1
+    assert [(tag, field_type, count) for tag, field_type, count, _ in exif] == [
+        (33434, 5, 1),  # ExposureTime RATIONAL
+        (33437, 5, 1),  # FNumber RATIONAL
+        (34850, 3, 1),  # ExposureProgram SHORT
+        (34855, 3, 1),  # ISOSpeedRatings (PhotographicSensitivity) SHORT
+        (36864, 7, 4),  # ExifVersion UNDEFINED x4
+        (36867, 2, 20),  # DateTimeOriginal ASCII "YYYY:MM:DD HH:MM:SS\0"
+        (36868, 2, 20),  # DateTimeDigitized
+        (37386, 5, 1),  # FocalLength RATIONAL [mm]
+        (41486, 5, 1),  # FocalPlaneXResolution RATIONAL
+        (41487, 5, 1),  # FocalPlaneYResolution RATIONAL
+        (41488, 3, 1),  # FocalPlaneResolutionUnit SHORT
+        (42033, 2, serial),  # BodySerialNumber ASCII
+        (42036, 2, lens),  # LensModel ASCII
+    ]
+    sizes = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 7: 1, 10: 8}
+    for _, field_type, count, field in ifd0 + exif:
+        if sizes[field_type] * count > 4:
+            assert struct.unpack("<I", field)[0] % 2 == 0
+    assert dict((e[0], e[3]) for e in exif)[36864] == b"0232"
+
+
+@pytest.mark.parametrize(
+    ("f_number", "ratio"), [(4.0, (4, 1)), (2.8, (14, 5)), (1.4, (7, 5)), (5.6, (28, 5)), (22.0, (22, 1))]
+)
+def test_camera_tags_read_back_through_exifread(f_number, ratio):
+    data = encode_dng(index_mosaic(), camera_metadata(f_number=f_number))
+    tags = exifread.process_file(io.BytesIO(data), details=False, extract_thumbnail=False)
+    fnumber = tags["EXIF FNumber"]
+    assert fnumber.field_type == FieldType.RATIO
+    assert isinstance(fnumber.values[0], Ratio)
+    assert (fnumber.values[0].num, fnumber.values[0].den) == ratio  # 2.8 = 28/10 = 14/5
+    expected = {
+        "EXIF ExposureTime": (FieldType.RATIO, [fractions.Fraction(1, 250)]),
+        "EXIF ISOSpeedRatings": (FieldType.SHORT, [800]),
+        "EXIF ExposureProgram": (FieldType.SHORT, [1]),
+        "EXIF FocalLength": (FieldType.RATIO, [35]),
+        "EXIF FocalPlaneXResolution": (FieldType.RATIO, [fractions.Fraction(204918, 100)]),
+        "EXIF FocalPlaneYResolution": (FieldType.RATIO, [fractions.Fraction(204918, 100)]),
+        "EXIF FocalPlaneResolutionUnit": (FieldType.SHORT, [3]),  # cm
+        "EXIF ExifVersion": (FieldType.UNDEFINED, [ord(c) for c in "0232"]),
+        "EXIF DateTimeOriginal": (FieldType.ASCII, "2024:05:17 14:03:27"),
+        "EXIF DateTimeDigitized": (FieldType.ASCII, "2024:05:17 14:03:27"),
+        "Image DateTime": (FieldType.ASCII, "2024:05:17 14:03:27"),
+        "Image Make": (FieldType.ASCII, "NIKON CORPORATION"),
+        "Image Model": (FieldType.ASCII, "NIKON D5100"),
+        "EXIF BodySerialNumber": (FieldType.ASCII, "6012345"),
+        "EXIF LensModel": (FieldType.ASCII, "AF-S DX Nikkor 35mm f/1.8G"),
+    }
+    for key, (field_type, values) in expected.items():
+        assert (tags[key].field_type, tags[key].values) == (field_type, values), key
+    assert str(tags["EXIF ExifVersion"]) == "0232"
+    assert str(tags["EXIF ExposureTime"]) == "1/250"
+
+
+def test_camera_tags_read_back_through_tifffile():
+    data = encode_dng(index_mosaic(), camera_metadata(focal_plane_resolution_unit="inch"))
+    with tifffile.TiffFile(io.BytesIO(data)) as tif:
+        page = tif.pages[0]
+        exif = page.tags["ExifTag"].value
+        assert page.tags["DateTime"].value == "2024:05:17 14:03:27"
+    assert exif["ExposureTime"] == (1, 250)
+    assert exif["FNumber"] == (14, 5)
+    assert exif["FocalLength"] == (35, 1)
+    assert exif["DateTimeOriginal"] == "2024:05:17 14:03:27"
+    assert exif["FocalPlaneResolutionUnit"] == 2  # inch
+    numerator, denominator = exif["FocalPlaneXResolution"]
+    assert numerator / denominator == pytest.approx(204918.0 * 0.0254, rel=1e-12)  # px/inch
+
+
+@pytest.mark.parametrize(
+    ("exposure", "rational"),
+    [(fractions.Fraction(1, 8000), (1, 8000)), (fractions.Fraction(1, 3), (1, 3)), (fractions.Fraction(30), (30, 1)),
+     (fractions.Fraction(10, 30), (1, 3)), (fractions.Fraction(13, 10), (13, 10)), (1 / 250, (1, 250))],
+)
+def test_fraction_exposure_is_written_as_that_ratio(exposure, rational):
+    data = encode_dng(index_mosaic(), camera_metadata(exposure_time_s=exposure))
+    with tifffile.TiffFile(io.BytesIO(data)) as tif:
+        assert tif.pages[0].tags["ExifTag"].value["ExposureTime"] == rational
+
+
+def test_libraw_reads_the_camera_tags(tmp_path):
+    metadata = camera_metadata()
+    path = tmp_path / "camera.dng"
+    write_dng(path, index_mosaic(), metadata)
+    with rawpy.imread(str(path)) as raw:
+        other, lens = raw.other, raw.lens
+    assert other.shutter_speed == pytest.approx(1 / 250, rel=FLOAT32_REL)
+    assert other.iso_speed == 800
+    assert other.aperture == pytest.approx(2.8, rel=FLOAT32_REL)
+    assert other.focal_length == pytest.approx(35.0, rel=FLOAT32_REL)
+    # LibRaw turns the local time into a POSIX time (mktime), rawpy back (fromtimestamp):
+    # the wall-clock time survives outside a DST gap.
+    assert other.timestamp == datetime.datetime(2024, 5, 17, 14, 3, 27)
+    assert lens.model == "AF-S DX Nikkor 35mm f/1.8G"
+
+
+@pytest.mark.parametrize(("make", "model"), REAL_CAMERAS)
+def test_real_make_and_model_change_only_rgb_xyz_matrix(tmp_path, make, model):
+    mosaic = random_mosaic((32, 48), 4095, seed=5)
+    ours = make_metadata(cfa_pattern="GRBG", black_level=0, white_level=4095)
+    theirs = dataclasses.replace(ours, make=make, model=model, unique_camera_model=f"{make} {model}")
+    decoded = [write_and_read(tmp_path, mosaic, m, f"{i}.dng") for i, m in enumerate((ours, theirs))]
+    for key in ("raw_image", "raw_image_visible", "raw_pattern", "color_matrix"):
+        np.testing.assert_array_equal(decoded[1][key], decoded[0][key], err_msg=key)
+    for key in ("color_desc", "num_colors", "black", "white", "camera_whitebalance", "daylight_whitebalance",
+                "flip", "shutter_speed", "iso_speed"):
+        assert decoded[1][key] == decoded[0][key], key
+    np.testing.assert_array_equal(decoded[1]["raw_image"], mosaic)
+    assert decoded_pattern(decoded[1]) == "GRBG"
+    assert decoded[1]["black"] == [0] * 4 and decoded[1]["white"] == 4095  # no table black/white
+    # The one change: rgb_xyz_matrix is that camera's table entry (zeros for our make).
+    np.testing.assert_array_equal(decoded[0]["rgb_xyz_matrix"], np.zeros((4, 3)))
+    assert np.abs(decoded[1]["rgb_xyz_matrix"][:3]).max() > 0.1
+    with rawpy.imread(str(tmp_path / "0.dng")) as raw0, rawpy.imread(str(tmp_path / "1.dng")) as raw1:
+        sizes = raw0.sizes, raw1.sizes
+        options = dict(adjust_maximum_thr=0, use_camera_wb=True, no_auto_bright=True, gamma=(1, 1), output_bps=16)
+        developed = raw0.postprocess(**options), raw1.postprocess(**options)
+    assert sizes[1] == sizes[0]
+    np.testing.assert_array_equal(developed[1], developed[0])
+
+
 # --- full development ------------------------------------------------------
 
 
@@ -282,6 +465,24 @@ def test_encode_dng_is_deterministic(tmp_path):
     assert first == second
     write_dng(tmp_path / "a.dng", mosaic, make_metadata())
     assert (tmp_path / "a.dng").read_bytes() == first
+
+
+def test_default_fields_keep_the_bytes_of_before():
+    assert hashlib.sha256(encode_dng(index_mosaic(), make_metadata())).hexdigest() == DEFAULT_SHA256
+    nikon = make_metadata(cfa_pattern="GBRG", make="NIKON CORPORATION", model="NIKON D5100",
+                          unique_camera_model="Nikon D5100", exposure_time_s=1 / 8000, iso=6400)
+    assert hashlib.sha256(encode_dng(index_mosaic(), nikon)).hexdigest() == NIKON_SHA256
+    # Unset optional fields are the defaults; a Fraction exposure is the float's ratio.
+    explicit = make_metadata(f_number=None, focal_length_m=None, datetime_original=None, exposure_program=None,
+                             focal_plane_resolution_px_per_m=None, focal_plane_resolution_unit="cm",
+                             body_serial_number=None, lens_model=None, exposure_time_s=fractions.Fraction(1, 125))
+    assert hashlib.sha256(encode_dng(index_mosaic(), explicit)).hexdigest() == DEFAULT_SHA256
+
+
+def test_camera_tags_are_deterministic():
+    first = encode_dng(index_mosaic(), camera_metadata())
+    assert encode_dng(index_mosaic(), camera_metadata()) == first
+    assert encode_dng(index_mosaic(), camera_metadata(lens_model="AF-S DX Nikkor 35mm f/1.8G ")) != first
 
 
 def test_non_contiguous_mosaic_encodes_like_its_copy():
@@ -352,6 +553,23 @@ BAD_METADATA = [
     ("calibration_illuminant1", 99, r"metadata.calibration_illuminant1 must be an Exif LightSource code"),
     ("make", "caméra", r"metadata.make must be a non-empty ASCII string"),
     ("model", "", r"metadata.model must be a non-empty ASCII string"),
+    ("f_number", 0.0, r"metadata.f_number must be > 0 \[1\] and fit an Exif RATIONAL, got 0.0"),
+    ("f_number", -2.8, r"metadata.f_number must be > 0"),
+    ("f_number", float("nan"), r"metadata.f_number must be finite"),
+    ("f_number", "f/4", r"metadata.f_number must be a real number"),
+    ("focal_length_m", 0.0, r"metadata.focal_length_m must be > 0 \[m\]"),
+    ("focal_length_m", 5e6, r"metadata.focal_length_m must be > 0 \[m\] and fit an Exif RATIONAL, got 5000000.0"),
+    ("datetime_original", "2024:05:17 14:03:27", r"metadata.datetime_original must be \"YYYY-MM-DDTHH:MM:SS\""),
+    ("datetime_original", "2024-05-17 14:03:27", r"metadata.datetime_original must be"),
+    ("datetime_original", "2024-13-01T00:00:00", r"metadata.datetime_original must be"),
+    ("datetime_original", "2024-5-7T14:03:27", r"metadata.datetime_original must be"),
+    ("datetime_original", "2024-05-17T14:03:27Z", r"metadata.datetime_original must be"),
+    ("exposure_program", 9, r"metadata.exposure_program must be in \[0, 8\]"),
+    ("focal_plane_resolution_px_per_m", (2e5,), r"metadata.focal_plane_resolution_px_per_m must hold 2 numbers"),
+    ("focal_plane_resolution_px_per_m", (2e5, 0.0), r"metadata.focal_plane_resolution_px_per_m entries must be > 0"),
+    ("focal_plane_resolution_unit", "mm", r"metadata.focal_plane_resolution_unit must be one of \('inch', 'cm'\)"),
+    ("body_serial_number", "", r"metadata.body_serial_number must be a non-empty ASCII string"),
+    ("lens_model", "Objectif Zeiss Planar 50 mm \u00e9", r"metadata.lens_model must be a non-empty ASCII"),
 ]
 
 
