@@ -30,6 +30,7 @@ from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiv
 from render.measurement import relative_illumination
 from render.sensor import Sensor
 
+from fit import camera_units as camera_units_
 from fit import dark as dark_signal
 from formats.scene_file import scene_from_dict
 
@@ -99,6 +100,10 @@ class Capture:
             bright structure (a reference patch a few pixels wide is brighter than most of its
             same-channel neighbours). The fitter leaves them out of its first solve and readmits
             those the fitted model explains (:mod:`fit.outliers`); None: none.
+        camera_units: with ``sensor.responsivity`` null, the channel balance b_c = k_c / k_G
+            measured from the frames (:mod:`fit.camera_units`): ``response`` then holds g b_c a, and
+            the fitted radiance is the green channel's C_G = k_G L / g [DN/s]; None with a known
+            responsivity.
     """
 
     directory: Path
@@ -125,6 +130,7 @@ class Capture:
     dark_rate_dn_per_s: np.ndarray | None = None
     dark_exposure_s: tuple = ()
     suspect: np.ndarray | None = None
+    camera_units: camera_units_.ChannelBalance | None = None
 
     def pose_scenes(self, fill: dict | None = None) -> tuple:
         """Every pose's :class:`render.scene.Scene` (float64), its unknown (null) fields set from
@@ -236,8 +242,9 @@ def load_capture(directory, binning: int = 1) -> Capture:
     if dark is not None:
         dark_hot, levels = dark_signal.dark_frame_hot(dark, exposure_s)
         signal = signal - np.stack([dark_signal.level_for(levels, t) for t in exposure_s])
+    responsivity = _responsivity(sensor_doc)
     sensor = Sensor(
-        responsivity=jnp.asarray(sensor_doc["responsivity"], jnp.float64),
+        responsivity=jnp.asarray(np.ones(3) if responsivity is None else responsivity, jnp.float64),
         gain=jnp.asarray(sensor_doc["gain_e_per_dn"], jnp.float64),
         read_noise=jnp.asarray(sensor_doc["read_noise_e"], jnp.float64),
         black_level=jnp.asarray(sensor_doc["black_level_dn"], jnp.float64),
@@ -252,7 +259,15 @@ def load_capture(directory, binning: int = 1) -> Capture:
     neighbour_hot = dark_signal.neighbour_hot(signal, exposure_s, clipped, sensor, prnu)
     hot = offset_hot | neighbour_hot
     x, y = (np.asarray(a, np.float64) for a in pixel_centers(camera))
-    response = (np.asarray(sensor.responsivity)[cfa_channels(pattern, (ny, nx))]
+    balance = None
+    if responsivity is None:  # camera units: k_c = g b_c, b_c measured (fit/camera_units.py)
+        try:
+            balance = camera_units_.channel_balance(signal, ~clipped & ~hot[None], pattern, float(sensor.gain))
+        except camera_units_.BalanceError as error:
+            raise CaptureError(f"{CAPTURE_FILE}: sensor.responsivity is null: {error}") from None
+        responsivity = float(sensor.gain) * balance.ratio
+        sensor = dataclasses.replace(sensor, responsivity=jnp.asarray(responsivity, jnp.float64))
+    response = (np.asarray(responsivity)[cfa_channels(pattern, (ny, nx))]
                 * _illumination(directory, document, camera))
     capture = Capture(
         directory=directory, document=document, signal=signal, exposure_s=exposure_s, pose=pose,
@@ -264,7 +279,7 @@ def load_capture(directory, binning: int = 1) -> Capture:
         dark_offset_dn=None if dark is None else dark.offset_dn,
         dark_rate_dn_per_s=None if dark is None else dark.rate_dn_per_s,
         dark_exposure_s=() if dark is None else dark.exposure_s,
-        suspect=neighbour_hot & ~offset_hot,
+        suspect=neighbour_hot & ~offset_hot, camera_units=balance,
     )
     return capture if binning == 1 else binned(capture, binning)
 
@@ -392,6 +407,25 @@ def _camera(camera_doc, mapping, resolution) -> PinholeCamera:
                                f"(or give fiducials and set camera.pixel_mapping to \"fiducials\")")
     return look_at(camera_doc["position_m"], camera_doc["look_at_m"], camera_doc.get("up") or [0.0, 0.0, 1.0],
                    *intrinsics, dtype=jnp.float64)
+
+
+def _responsivity(sensor_doc) -> np.ndarray | None:
+    """sensor.responsivity [e-/(W m^-2 sr^-1 s)], (3,), or None where it is null (camera units)."""
+    if "responsivity" not in sensor_doc:
+        raise CaptureError(f"{CAPTURE_FILE}: sensor.responsivity is required: k_R, k_G, k_B "
+                           f"[e-/(W m^-2 sr^-1 s)], or null for a camera of unknown absolute response")
+    value = sensor_doc["responsivity"]
+    if value is None:
+        return None
+    try:
+        k = np.array(value, np.float64)
+    except (TypeError, ValueError):
+        k = None
+    if k is None or k.shape != (3,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
+        raise CaptureError(f"{CAPTURE_FILE}: sensor.responsivity must be three numbers > 0 "
+                           f"e-/(W m^-2 sr^-1 s) (k_R, k_G, k_B), or null for a camera of unknown "
+                           f"absolute response (camera units), got {value!r}")
+    return k
 
 
 def _fiducial_homographies(document) -> np.ndarray:

@@ -58,6 +58,7 @@ import scipy.stats
 
 import render
 from fit import model
+from fit.camera_units import CAMERA_IRRADIANCE_UNIT
 from fit.capture_file import Capture, CaptureError, receiver_coordinates
 from fit.fitter import scenes_from_capture
 from render.raytrace import visible
@@ -865,7 +866,8 @@ def check_laws(capture: Capture, target=None, radius_m: float | None = None, pro
             values, _ = measure(capture, st, target_entry["radius_m"], scenes, factor=shape_factor)
 
     document = {"format_version": FORMAT_VERSION, "kind": KIND, "capture": str(capture.directory),
-                "quantity": "rho_E", "unit": "W/m^2", "target": target_entry,
+                "quantity": "rho_E", "unit": "W/m^2" if capture.camera_units is None else CAMERA_IRRADIANCE_UNIT,
+                "target": target_entry,
                 "poses": [dataclasses.asdict(v) for v in values], "inverse_square": None, "cosine": []}
     factor, factor_error, size_source = (None if fit_size else 1.0), 0.0, "capture"
     if "light_distance" in present:

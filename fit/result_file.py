@@ -97,9 +97,12 @@ def true_value(name, truth):
     return None
 
 
-def analysis_document(analysis, capture_directory: str, truth: dict | None = None, provenance: dict | None = None) -> dict:
+def analysis_document(analysis, capture_directory: str, truth: dict | None = None, provenance: dict | None = None,
+                      camera_units=None) -> dict:
     """RESULT.json of an :class:`fit.analysis.Analysis`: the chosen fit plus identifiability,
-    fitted combinations, fixed values and the model-selection table."""
+    fitted combinations, fixed values and the model-selection table. ``camera_units``: the
+    capture's :class:`fit.camera_units.ChannelBalance` where its responsivity is null (the
+    emission is then in camera units: :func:`in_camera_units`)."""
     document = result_document(analysis.result, capture_directory, truth)
     document["model"] = analysis.model
     document["model_reason"] = analysis.reason
@@ -126,9 +129,62 @@ def analysis_document(analysis, capture_directory: str, truth: dict | None = Non
         {"kind": v.kind, "parameters": list(v.parameters), "standard_error": v.standard_error, "message": v.message}
         for v in analysis.verdicts]
     document["model_selection"] = list(analysis.selection)
+    if camera_units is not None:
+        in_camera_units(document, camera_units, truth)
     if provenance is not None:
         document["provenance"] = provenance
     return json_safe(document)
+
+
+def in_camera_units(document: dict, balance, truth: dict | None) -> None:
+    """Relabel a RESULT document of a camera-units fit in place (docs/result.md, *Camera units*).
+
+    The fitted emission is the green channel's C_G = k_G L / g [DN/s] (the point model's
+    intensity: k_G I / g [DN m^2/s]); its truth, where a truth.json holds the sensor's responsivity
+    and gain, is converted alike. ``camera_units`` gets the channel balance and every channel's
+    emission C_c = b_c C_G with standard errors."""
+    from fit import camera_units as cu
+
+    light = (truth or {}).get("scene", {}).get("light", {})
+    units = {"radiance": cu.CAMERA_RADIANCE_UNIT, "intensity": cu.CAMERA_INTENSITY_UNIT}
+    section = {"balance": balance.as_dict(), "reference_channel": "G",
+               "meaning": "C_c = k_c L / g: the DN rate per unit relative illumination that a pixel of channel c "
+                          "records seeing radiance L (intensity: k_c I / g)"}
+    for name, unit in units.items():
+        entry = document["parameters"].get(name)
+        if entry is None:
+            continue
+        entry["unit"] = unit
+        entry["camera_units"] = True
+        value, error = float(entry["value"][0]), float(entry["standard_error"][0])
+        per_channel = cu.camera_radiance(value, error, balance)
+        per_channel["unit"] = unit
+        true_natural = None
+        if truth is not None:
+            if name == "radiance":
+                true_natural = light.get("radiance")
+            elif light.get("radiance") is not None:
+                area = (light["size"][0] * light["size"][1] if light.get("size")
+                        else math.pi * light["radius"] ** 2 if light.get("radius") else None)
+                true_natural = None if area is None else light["radiance"] * area
+        true = cu.true_camera_radiance(truth, true_natural) if truth is not None else None
+        entry.pop("true", None)
+        entry.pop("pull", None)
+        if true is not None:
+            entry["true"] = [true[1]]
+            entry["pull"] = [(value - true[1]) / error]
+            per_channel["true"] = true
+            per_channel["pull"] = [(v - t) / e for v, t, e in zip(per_channel["value"], true, per_channel["standard_error"])]
+        section[name] = per_channel
+    for name, unit in (("intensity", cu.CAMERA_INTENSITY_UNIT), ("flux", cu.CAMERA_INTENSITY_UNIT + " sr")):
+        if name in document.get("derived", {}):
+            document["derived"][name]["unit"] = unit
+    for entry in document.get("combinations", {}).values():
+        if entry.get("unit") == model.UNITS["radiance"]:
+            entry["unit"] = cu.CAMERA_RADIANCE_UNIT
+            entry.pop("true", None)
+            entry.pop("pull", None)
+    document["camera_units"] = section
 
 
 def display_frame(capture, used) -> int:

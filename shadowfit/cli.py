@@ -580,10 +580,19 @@ def _fit(args) -> int:
     if result.outliers is not None and result.outliers.count:
         print(f"  outliers: {result.outliers.count} values left out beyond {result.outliers.threshold_sigma:g} sigma "
               f"({int(result.outliers.hot_pixels.sum())} pixels in every frame), listed in RESULT.json")
+    parameters = outcome.document["parameters"]
     for name in result.layout.names:
         values = ", ".join(f"{v:.6g} +- {e:.2g}" for v, e in zip(result.values[name], result.standard_errors[name]))
-        print(f"  {name} = {values} {UNITS[name]}")
-    for name, entry in analysis.combinations.items():
+        unit = parameters.get(name, {}).get("unit", UNITS[name])
+        note = " (camera units, green channel)" if parameters.get(name, {}).get("camera_units") else ""
+        print(f"  {name} = {values} {unit}{note}")
+    camera = outcome.document.get("camera_units") or {}
+    for name in ("radiance", "intensity"):
+        if name in camera:
+            per_channel = ", ".join(f"{c} {v:.6g} +- {e:.2g}" for c, v, e in
+                                    zip(camera[name]["channels"], camera[name]["value"], camera[name]["standard_error"]))
+            print(f"  {name} per channel: {per_channel} {camera[name]['unit']}")
+    for name, entry in outcome.document.get("combinations", analysis.combinations).items():
         print(f"  {name} = {entry['value']:.6g} +- {entry['standard_error']:.2g} {entry['unit']}")
     for verdict in analysis.verdicts:
         print(f"  note: {verdict.message}")

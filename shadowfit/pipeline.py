@@ -50,7 +50,8 @@ def fit_outputs(capture, analysis, output: Path, truth: dict | None, run_provena
     """
     from fit.result_file import analysis_document, images_arrays
 
-    document = analysis_document(analysis, capture_label or str(capture.directory), truth, run_provenance)
+    document = analysis_document(analysis, capture_label or str(capture.directory), truth, run_provenance,
+                                 camera_units=capture.camera_units)
     images, arrays = images_arrays(capture, analysis)
     sidecar = output.with_suffix(".npz")
     document["images"] = {"file": sidecar.name, **images}
