@@ -423,3 +423,44 @@ def test_stderr_still_works_after_a_read(tmp_path, capfd):
     print("printed", file=sys.stderr)
     assert capfd.readouterr().err == "after\nprinted\n"
 
+
+
+def libraw_reporting(monkeypatch, **values):
+    """Make LibRaw's side report ``values`` (e.g. iso=400.0) instead of what it read."""
+    original = raw_metadata._libraw_values
+
+    def patched(rawpy, name, with_mosaic):
+        return {**original(rawpy, name, with_mosaic), **values}
+
+    monkeypatch.setattr(raw_metadata, "_libraw_values", patched)
+
+
+def test_iso_disagreement_is_refused(tmp_path, monkeypatch):
+    # LibRaw reads ISO only from the EXIF IFD, so no byte patch separates the two readers: LibRaw's
+    # side is replaced instead.
+    path = write(tmp_path, camera_metadata(iso=800))
+    libraw_reporting(monkeypatch, iso=400.0)
+    with pytest.raises(RawFileError, match=r"LibRaw's ISO speed 400 disagrees with EXIF ISOSpeedRatings 800$"):
+        read_raw_metadata(path)
+
+
+@pytest.mark.parametrize(("libraw_iso", "expected"), [(102400.0, 102400), (0.0, 65535), (51200.0, 65535)])
+def test_saturated_exif_iso_yields_to_a_larger_libraw_iso(tmp_path, monkeypatch, libraw_iso, expected):
+    path = write(tmp_path, camera_metadata(iso=65535))  # Exif: "65535 or more"
+    libraw_reporting(monkeypatch, iso=libraw_iso)
+    assert read_raw_metadata(path).iso == expected
+
+
+def test_libraw_complaints_on_a_successful_read_refuse_the_file(tmp_path, monkeypatch, capfd):
+    path = write(tmp_path, camera_metadata())
+    original = raw_metadata._libraw_values
+
+    def complaining(rawpy, name, with_mosaic):
+        found = original(rawpy, name, with_mosaic)
+        os.write(2, f"{name}: data corrupted at 1234\n".encode())  # what LibRaw's data callback prints
+        return found
+
+    monkeypatch.setattr(raw_metadata, "_libraw_values", complaining)
+    with pytest.raises(RawFileError, match=r"photo\.dng: LibRaw reported damaged data \(data corrupted at 1234\)$"):
+        read_raw_metadata(path)
+    assert capfd.readouterr().err == ""
