@@ -26,7 +26,8 @@ import numpy as np
 import rawpy
 
 from render.bayer import CFA_PATTERNS, cfa_channels
-from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiver
+from render.camera import (PinholeCamera, intrinsic_matrix, look_at, pixel_centers, pixel_to_receiver,
+                           receiver_homography)
 from render.measurement import relative_illumination
 from render.sensor import Sensor
 
@@ -41,6 +42,8 @@ EXPOSURE_RTOL = 1e-4  # [1]: file and capture.json exposure times must agree thi
 MAX_PSF_SIGMA_PX = 8.0  # px: a Gaussian lens PSF wider than this is a defocused capture or a unit mistake
 MAX_PRNU_RMS = 0.1  # [1]: real sensors have 0.003 to 0.015; 10 % is not a calibrated sensor
 PIXEL_MAPPINGS = ("camera", "fiducials")
+OCCLUDED_VIEW_MARGIN_PX = 2  # px: pixels this close to an occluder's silhouette are left out (fiducial mapping)
+MAX_MASK_MARGIN_PX = 50.0  # px: a wider margin around markers is a unit mistake
 MIN_FIDUCIALS = 4  # a homography has 8 degrees of freedom, 2 per correspondence
 RAW_SUFFIXES = (".dng", ".nef", ".cr2", ".cr3", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
 
@@ -104,6 +107,9 @@ class Capture:
             measured from the frames (:mod:`fit.camera_units`): ``response`` then holds g b_c a, and
             the fitted radiance is the green channel's C_G = k_G L / g [DN/s]; None with a known
             responsivity.
+        excluded: (F, ny, nx) bool, values left out of every use for what they see: the printed
+            markers of capture.json's ``markers`` layout (their squares grown by
+            ``markers_mask_margin_px``, mapped by each pose's homography); None: none.
     """
 
     directory: Path
@@ -131,6 +137,7 @@ class Capture:
     dark_exposure_s: tuple = ()
     suspect: np.ndarray | None = None
     camera_units: camera_units_.ChannelBalance | None = None
+    excluded: np.ndarray | None = None
 
     def pose_scenes(self, fill: dict | None = None) -> tuple:
         """Every pose's :class:`render.scene.Scene` (float64), its unknown (null) fields set from
@@ -173,8 +180,9 @@ class Capture:
 
     @property
     def usable(self) -> np.ndarray:
-        """(F, ny, nx) bool: values the fit uses (neither clipped nor hot)."""
-        return ~self.clipped & ~self.hot[None]
+        """(F, ny, nx) bool: values the fit uses (neither clipped nor hot nor excluded)."""
+        usable = ~self.clipped & ~self.hot[None]
+        return usable if self.excluded is None else usable & ~self.excluded
 
     @property
     def pixels_per_value(self) -> int:
@@ -269,17 +277,19 @@ def load_capture(directory, binning: int = 1) -> Capture:
         sensor = dataclasses.replace(sensor, responsivity=jnp.asarray(responsivity, jnp.float64))
     response = (np.asarray(responsivity)[cfa_channels(pattern, (ny, nx))]
                 * _illumination(directory, document, camera))
+    homographies = _fiducial_homographies(document) if mapping == "fiducials" else None
     capture = Capture(
         directory=directory, document=document, signal=signal, exposure_s=exposure_s, pose=pose,
         clipped=clipped, hot=hot, camera=camera, sensor=sensor, x_px=x, y_px=y, response=response,
         peak_share=np.ones_like(response), poses=tuple(p["scene"] for p in document["poses"]),
         unknown=tuple(document.get("unknown", ())), pixel_mapping=mapping,
-        homographies=_fiducial_homographies(document) if mapping == "fiducials" else None,
+        homographies=homographies,
         psf_sigma_px=psf_sigma, prnu_rms=prnu,
         dark_offset_dn=None if dark is None else dark.offset_dn,
         dark_rate_dn_per_s=None if dark is None else dark.rate_dn_per_s,
         dark_exposure_s=() if dark is None else dark.exposure_s,
         suspect=neighbour_hot & ~offset_hot, camera_units=balance,
+        excluded=_excluded(document, pose, (ny, nx), homographies, camera),
     )
     return capture if binning == 1 else binned(capture, binning)
 
@@ -392,6 +402,7 @@ def binned(capture: Capture, factor: int) -> Capture:
         suspect=None if capture.suspect is None else (
             blocks(capture.hot).any(-1) & ~blocks(capture.hot & ~capture.suspect).any(-1)),
         response=block_response, peak_share=peak / block_response,
+        excluded=None if capture.excluded is None else blocks(capture.excluded).any(-1),
         binning=capture.binning * factor)
 
 
@@ -407,6 +418,102 @@ def _camera(camera_doc, mapping, resolution) -> PinholeCamera:
                                f"(or give fiducials and set camera.pixel_mapping to \"fiducials\")")
     return look_at(camera_doc["position_m"], camera_doc["look_at_m"], camera_doc.get("up") or [0.0, 0.0, 1.0],
                    *intrinsics, dtype=jnp.float64)
+
+
+def _excluded(document, frame_pose, shape, homographies, camera) -> np.ndarray | None:
+    """(F, ny, nx) bool: pixels that see a printed marker, and with the fiducial mapping those whose
+    line of sight an occluder hides (:func:`hidden_by_occluders`); None where there are neither."""
+    markers = _marker_pixels(document, frame_pose, shape, homographies, camera)
+    if homographies is None or not any(p["scene"].get("occluders") for p in document["poses"]):
+        return markers
+    hidden = np.stack([hidden_by_occluders(homographies[p], camera, _filled(pose_doc["scene"]), shape)
+                       for p, pose_doc in enumerate(document["poses"])])[np.asarray(frame_pose)]
+    return hidden if markers is None else markers | hidden
+
+
+def camera_center_from_homography(receiver_from_pixel, camera) -> np.ndarray:
+    """The centre of projection in receiver-plane coordinates (s, t, n) [m], n > 0 on the lit side.
+
+    The pixel-from-receiver homography is H ~ K [r1 r2 t] (Zhang 2000, section 2.3: r1, r2 the
+    receiver's u and v axes and t its origin in camera coordinates), so with the intrinsics K,
+    [r1 r2 t] = K^-1 H / |K^-1 h1| (sign such that the receiver lies in front, t_z > 0), r3 =
+    r1 x r2 after orthonormalising (r1, r2), and the camera centre is -R^T t.
+
+    References:
+        Z. Zhang, "A flexible new technique for camera calibration", IEEE TPAMI 22 (2000) 1330.
+    """
+    K = np.asarray(intrinsic_matrix(camera), np.float64)
+    H = np.linalg.inv(np.asarray(receiver_from_pixel, np.float64))
+    M = np.linalg.solve(K, H)
+    M = M / (0.5 * (np.linalg.norm(M[:, 0]) + np.linalg.norm(M[:, 1])))
+    if M[2, 2] < 0:
+        M = -M
+    u, _, vt = np.linalg.svd(M[:, :2], full_matrices=False)
+    r12 = u @ vt  # the nearest orthonormal pair
+    R = np.column_stack([r12, np.cross(r12[:, 0], r12[:, 1])])
+    center = -R.T @ M[:, 2]
+    return center if center[2] > 0 else center * np.array([1.0, 1.0, -1.0])
+
+
+def hidden_by_occluders(receiver_from_pixel, camera, scene_doc, shape, margin_px: int = OCCLUDED_VIEW_MARGIN_PX):
+    """(ny, nx) bool: pixels whose line of sight to the receiver point the fiducial homography maps
+    them to is blocked by an occluder, seen from the camera centre the homography and the
+    intrinsics give (:func:`camera_center_from_homography`), grown by ``margin_px`` pixels (the
+    centre's error with approximate intrinsics, and the footprint)."""
+    from scipy.ndimage import binary_dilation
+    from render.raytrace import visible
+
+    scene = scene_from_dict(scene_doc)[0]
+    receiver = scene.receiver
+    s, t, n = camera_center_from_homography(receiver_from_pixel, camera)
+    center = np.asarray(receiver.origin) + s * np.asarray(receiver.u_axis) + t * np.asarray(receiver.v_axis) \
+        + n * np.asarray(receiver.normal)
+    ny, nx = shape
+    x, y = np.meshgrid(np.arange(nx, dtype=np.float64), np.arange(ny, dtype=np.float64), indexing="xy")
+    mapped = np.stack([x, y, np.ones_like(x)], axis=-1) @ np.asarray(receiver_from_pixel, np.float64).T
+    st = mapped[..., :2] / mapped[..., 2:]
+    points = (np.asarray(receiver.origin) + st[..., :1] * np.asarray(receiver.u_axis)
+              + st[..., 1:] * np.asarray(receiver.v_axis))
+    seen = np.asarray(visible(scene.occluders, jnp.asarray(np.broadcast_to(center, points.shape)),
+                              jnp.asarray(points)))
+    hidden = ~seen
+    return binary_dilation(hidden, iterations=margin_px) if margin_px > 0 and hidden.any() else hidden
+
+
+def _marker_pixels(document, frame_pose, shape, homographies, camera) -> np.ndarray | None:
+    """(F, ny, nx) bool: the pixels that see a printed marker (capture.json ``markers``), or None."""
+    layout_doc = document.get("markers")
+    if layout_doc is None:
+        return None
+    from fit import markers  # only captures with markers need OpenCV's dictionaries
+
+    try:
+        layout = markers.as_layout(layout_doc)
+    except ValueError as error:
+        raise CaptureError(f"{CAPTURE_FILE}: {error}") from None
+    margin = document.get("markers_mask_margin_px", markers.DEFAULT_MASK_MARGIN_PX)
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin <= MAX_MASK_MARGIN_PX:
+        raise CaptureError(f"{CAPTURE_FILE}: markers_mask_margin_px must be a number from 0 to "
+                           f"{MAX_MASK_MARGIN_PX:g} px, got {margin!r}")
+    per_pose = []
+    for p, pose_doc in enumerate(document["poses"]):
+        if homographies is not None:
+            receiver_from_pixel = homographies[p]
+        else:
+            receiver = scene_from_dict(_filled(pose_doc["scene"]))[0].receiver
+            receiver_from_pixel = np.linalg.inv(np.asarray(receiver_homography(camera, receiver), np.float64))
+        per_pose.append(markers.marker_mask(receiver_from_pixel, layout, shape, float(margin)))
+    return np.stack([per_pose[p] for p in frame_pose])
+
+
+def _filled(scene_doc) -> dict:
+    """A pose scene with its unknown (null) fields set to placeholders (only its geometry is used)."""
+    data = copy.deepcopy(scene_doc)
+    for section in ("light", "receiver"):
+        for field, value in list(data.get(section, {}).items()):
+            if value is None:
+                data[section][field] = PLACEHOLDER.get(field, 1.0)
+    return data
 
 
 def _responsivity(sensor_doc) -> np.ndarray | None:

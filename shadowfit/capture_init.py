@@ -1,0 +1,246 @@
+"""``shadowfit capture init``: a capture directory from a folder of RAW photos and a SETUP.json.
+
+What the photographer measured with a tape is in SETUP.json (:mod:`formats.setup_file`); what
+the camera knows is in the files (exposure, ISO, f-number, focal length, make and model, size,
+CFA pattern, levels: :mod:`formats.raw_metadata`); the rest is measured from the frames:
+
+* the pixel-to-receiver homography of every pose from its printed ArUco markers
+  (:func:`fit.markers.pose_markers`: detected, never typed), written as the pose's fiducials
+  (every used marker corner: its detected pixel position and its receiver-plane coordinates) with
+  ``camera.pixel_mapping: "fiducials"``; the markers' own pixels are left out of the fit by the
+  loader (capture.json ``markers``);
+* the conversion gain and read noise by photon transfer where SETUP.json does not give them
+  (:func:`fit.photon_transfer.estimate_gain`: pairs of frames of one pose);
+* the intrinsics for the cos^4 falloff from the EXIF focal length and focal-plane resolution
+  (or SETUP.json's camera section);
+* the responsivity stays null unless SETUP.json gives it: the fit then reports the emission in
+  camera units (:mod:`fit.camera_units`).
+
+Nothing is written unless everything checks: the directory is built beside the target and
+renamed into place. Every problem is an :class:`InitError` (or a SetupError / RawFileError /
+MarkerError) with a one-line message naming the file or field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from formats.raw_metadata import RawFileError, read_raw_mosaic
+from formats.setup_file import SERIES_UNITS, load_setup
+from render.bayer import CFA_PATTERNS
+
+EXPOSURE_RTOL = 1e-3  # [1]: a file's exposure and SETUP.json's must agree this well (1/3 s vs 0.333 s passes)
+SATURATION_MARGIN_DN = 2.0  # DN: as fit.capture_file
+FORMAT_VERSION = 1
+
+
+class InitError(ValueError):
+    """The photos and the setup cannot make a capture; the message is one line."""
+
+
+def init_capture(photos, setup_path, output, force: bool = False, say=None) -> dict:
+    """Write a capture directory at ``output`` from RAW ``photos`` and ``setup_path`` (SETUP.json).
+
+    Args:
+        photos: paths of the RAW files (light and dark frames), in any order: SETUP.json's
+            ``poses[p].photos`` and ``dark_photos`` name them (by file name).
+        setup_path: the SETUP.json.
+        output: the capture directory to write (must not exist unless ``force``).
+        force: replace ``output`` if it exists.
+        say: optional callable(str) for progress lines.
+
+    Returns:
+        The capture.json document written.
+    """
+    say = say or (lambda message: None)
+    output = Path(output)
+    if output.exists() and not force:
+        raise InitError(f"-o/--output {output} exists (give --force to replace it)")
+    setup = load_setup(setup_path)
+    by_name = _photos_by_name(photos)
+    wanted = [name for pose in setup.poses for name in pose.photos] + list(setup.dark_photos)
+    for name in wanted:
+        if name not in by_name:
+            raise InitError(f"{setup_path}: photo {name} is not among the {len(by_name)} photos given")
+    extra = sorted(set(by_name) - set(wanted))
+    if extra:
+        raise InitError(f"{by_name[extra[0]]}: not in {setup_path} (list it under a pose's photos or dark_photos)")
+    frames, first = [], None
+    for pose in setup.poses:
+        for k, name in enumerate(pose.photos):
+            mosaic, meta = read_raw_mosaic(by_name[name])
+            first = _consistent(meta, first, by_name[name])
+            if pose.exposures_s is not None:
+                stated = pose.exposures_s[k]
+                if abs(meta.exposure_time_s - stated) > EXPOSURE_RTOL * stated:
+                    raise InitError(f"{by_name[name]}: exposure {meta.exposure_time} s = {meta.exposure_time_s:.6g} s "
+                                    f"in the file disagrees with {setup_path} poses[{pose.index}].exposures_s[{k}] = "
+                                    f"{stated:g} s")
+            frames.append((pose.index, name, mosaic, meta))
+    darks = []
+    for name in setup.dark_photos:
+        mosaic, meta = read_raw_mosaic(by_name[name])
+        first = _consistent(meta, first, by_name[name])
+        darks.append((name, mosaic, meta))
+    say(f"read {len(frames)} frames in {len(setup.poses)} poses and {len(darks)} dark frames: "
+        f"{first.make} {first.model}, {first.width_px} x {first.height_px} px, {first.cfa_pattern}")
+    black = float(np.mean(first.black_level_dn))
+    white = float(first.white_level_dn)
+    camera, intrinsics = _intrinsics(setup, first, setup_path)
+    psf = float(setup.optics.get("psf_sigma_px", 0.0))
+    poses_doc, marker_report = [], []
+    from fit.markers import as_layout, pose_markers  # OpenCV only here
+
+    layout = as_layout(setup.markers)
+    for pose in setup.poses:
+        members = [f for f in frames if f[0] == pose.index]
+        label = ", ".join(f"{by_name[f[1]]}" for f in members)
+        fit, detections = pose_markers([f[2] for f in members], [f[3].exposure_time_s for f in members], black,
+                                       white, first.cfa_pattern, layout, label, psf_sigma_px=psf)
+        by_id = {d.id: d for d in detections}
+        st_of = dict(zip(layout.ids, _corners_st(layout)))
+        fiducials = [{"receiver_st_m": [float(v) for v in st_of[i][c]],
+                      "pixel_xy": [float(v) for v in by_id[i].corners_px[c]], "marker": int(i), "corner": c}
+                     for i in fit.ids for c in range(4)]
+        poses_doc.append({"index": pose.index, "series": pose.series, "value": pose.value,
+                          "unit": SERIES_UNITS[pose.series], "scene": pose.scene, "fiducials": fiducials})
+        marker_report.append({"pose": pose.index, "markers_used": list(fit.ids), "missing": list(fit.missing_ids),
+                              "rejected": list(fit.rejected_ids), "reprojection_rms_px": fit.rms_px,
+                              "reprojection_max_px": fit.max_px})
+        say(f"pose {pose.index}: {len(fit.ids)} of {len(layout.ids)} markers, reprojection rms {fit.rms_px:.3f} px, "
+            f"max {fit.max_px:.3f} px")
+    gain, read_noise, noise_source = _noise(setup, frames, white, black)
+    if noise_source != "setup":
+        say(f"photon transfer: {noise_source.summary()}")
+    sensor = {"cfa_pattern": first.cfa_pattern, "bit_depth": int(math.ceil(math.log2(white + 1))),
+              "black_level_dn": black, "white_level_dn": white, "gain_e_per_dn": gain, "read_noise_e": read_noise,
+              "iso": first.iso, "responsivity": setup.sensor.get("responsivity")}
+    if setup.sensor.get("prnu_rms"):
+        sensor["prnu_rms"] = float(setup.sensor["prnu_rms"])
+    optics = {"f_number": first.f_number, "relative_illumination": setup.optics.get("relative_illumination", "cos4"),
+              "flat_field": None}
+    if psf > 0.0:
+        optics["psf_sigma_px"] = psf
+    document = {
+        "format_version": FORMAT_VERSION, "kind": "shadowfit.capture", "description": setup.description,
+        "units": {"sensor.responsivity": "e-/(W m^-2 sr^-1 s)", "scene": "as in docs/scene.md: m, W/(m^2 sr), W/sr"},
+        "camera": camera, "sensor": sensor, "optics": optics, "unknown": list(setup.unknown), "scene": setup.scene,
+        "markers": setup.markers, "poses": poses_doc,
+        "frames": [{"file": f"frames/{name}", "pose": p, "exposure_time_s": meta.exposure_time_s, "iso": meta.iso}
+                   for p, name, _, meta in frames],
+        "capture_init": {
+            "camera": {"make": first.make, "model": first.model, "lens": first.lens_model},
+            "intrinsics": intrinsics, "markers": marker_report,
+            "noise": ({"source": "setup"} if noise_source == "setup"
+                      else {"source": "photon_transfer", **noise_source.as_dict()}),
+            "responsivity": "setup" if setup.sensor.get("responsivity") is not None else "null: camera units",
+            "photos": {name: {"datetime_original": meta.datetime_original, "exposure_time": str(meta.exposure_time)}
+                       for _, name, _, meta in frames},
+        },
+    }
+    if darks:
+        document["dark_frames"] = [{"file": f"dark/{name}", "exposure_time_s": meta.exposure_time_s, "iso": meta.iso}
+                                   for name, _, meta in darks]
+    _write(output, document, [(by_name[name], f"frames/{name}") for _, name, _, _ in frames]
+           + [(by_name[name], f"dark/{name}") for name, _, _ in darks], force)
+    return document
+
+
+def _photos_by_name(photos) -> dict:
+    out = {}
+    for path in photos:
+        path = Path(path)
+        if path.name in out:
+            raise InitError(f"{path}: two photos named {path.name} ({out[path.name]} too)")
+        if not path.is_file():
+            raise RawFileError(f"{path}: no such file")
+        out[path.name] = path
+    if not out:
+        raise InitError("no photos given")
+    return out
+
+
+def _consistent(meta, first, path):
+    if meta.cfa_pattern not in CFA_PATTERNS:
+        raise InitError(f"{path}: CFA pattern {meta.cfa_pattern} is not a 2 x 2 Bayer pattern "
+                        f"({', '.join(CFA_PATTERNS)})")
+    if len(set(meta.black_level_dn)) != 1:
+        raise InitError(f"{path}: black levels differ per CFA site ({', '.join(map(str, meta.black_level_dn))} DN); "
+                        f"capture.json holds one black level")
+    if first is None:
+        return meta
+    for field, unit in (("make", ""), ("model", ""), ("width_px", " px"), ("height_px", " px"), ("cfa_pattern", ""),
+                        ("black_level_dn", " DN"), ("white_level_dn", " DN")):
+        if getattr(meta, field) != getattr(first, field):
+            raise InitError(f"{path}: {field} {getattr(meta, field)}{unit} differs from {first.path}'s "
+                            f"{getattr(first, field)}{unit} (one camera and one mode per capture)")
+    return first
+
+
+def _intrinsics(setup, meta, setup_path) -> tuple[dict, dict]:
+    focal = setup.camera.get("focal_length_m", meta.focal_length_m)
+    focal_source = "setup" if "focal_length_m" in setup.camera else "exif"
+    if focal is None:
+        raise InitError(f"{meta.path}: no EXIF FocalLength; give camera.focal_length_m [m] in {setup_path}")
+    size = setup.camera.get("sensor_size_m")
+    size_source = "setup"
+    if size is None:
+        size = meta.sensor_size_m()
+        size_source = "exif focal-plane resolution"
+    if size is None:
+        raise InitError(f"{meta.path}: no EXIF FocalPlaneXResolution / FocalPlaneYResolution; give "
+                        f"camera.sensor_size_m [m] in {setup_path}")
+    camera = {"model": "pinhole", "pixel_mapping": "fiducials", "position_m": None, "look_at_m": None, "up": None,
+              "focal_length_m": float(focal), "sensor_size_m": [float(v) for v in size],
+              "resolution_px": [meta.width_px, meta.height_px]}
+    fx = float(focal) * meta.width_px / float(size[0])
+    return camera, {"focal_length_m": float(focal), "focal_length_source": focal_source,
+                    "sensor_size_m": [float(v) for v in size], "sensor_size_source": size_source,
+                    "fx_px": fx, "principal_point_px": [(meta.width_px - 1) / 2, (meta.height_px - 1) / 2],
+                    "use": "the cos^4 falloff only: the markers' homography maps pixels to the receiver"}
+
+
+def _noise(setup, frames, white, black):
+    if "gain_e_per_dn" in setup.sensor:
+        return float(setup.sensor["gain_e_per_dn"]), float(setup.sensor["read_noise_e"]), "setup"
+    from fit.photon_transfer import PhotonTransferError, estimate_gain
+
+    raw = np.stack([f[2] for f in frames]).astype(np.float64)
+    try:
+        estimate = estimate_gain(raw - black, np.array([f[3].exposure_time_s for f in frames]),
+                                 np.array([f[0] for f in frames]), raw >= white - SATURATION_MARGIN_DN,
+                                 cfa_pattern=frames[0][3].cfa_pattern)
+    except PhotonTransferError as error:
+        raise InitError(f"photon transfer: {error}; or give sensor.gain_e_per_dn and read_noise_e in SETUP.json") from None
+    return float(estimate.gain_e_per_dn), float(estimate.read_noise_e), estimate
+
+
+def _corners_st(layout):
+    from data_synth.markers import corners_st
+
+    return corners_st(layout)
+
+
+def _write(output: Path, document: dict, files, force: bool) -> None:
+    """Build the directory beside ``output`` and rename it into place (nothing half-written)."""
+    output.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.", dir=output.parent))
+    try:
+        for source, relative in files:
+            target = staging / relative
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, target)
+        (staging / "capture.json").write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")
+        if output.exists() and force:
+            shutil.rmtree(output)
+        os.replace(staging, output)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
