@@ -125,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     render_parser.set_defaults(handler=_render)
     _add_synth(commands)
+    _add_capture(commands)
     _add_fit(commands)
     _add_batch(commands)
     _add_laws(commands)
@@ -325,6 +326,82 @@ def _add_synth(commands) -> None:
     synth.add_argument("--tiff", action="store_true",
                        help="also write a linear 16-bit TIFF copy of every frame (as the plan's write_tiff)")
     synth.set_defaults(handler=_synth)
+
+
+CAPTURE_DESCRIPTION = """\
+Your own photos (docs/photos.md).
+
+  capture init PHOTOS... --geometry SETUP.json -o DIR
+      reads each RAW file's exposure, ISO, f-number, focal length, make and
+      model, size, CFA pattern and levels (LibRaw and the EXIF, which must
+      agree); groups the frames into poses as SETUP.json lists them; finds
+      the printed ArUco markers in every pose (the pixel-to-receiver
+      homography and its reprojection error); estimates the gain and read
+      noise by photon transfer unless SETUP.json gives them; and writes a
+      capture directory that `shadowfit fit` accepts, with the responsivity
+      null unless SETUP.json gives it (the emission is then fitted in camera
+      units, DN/s).
+  capture example -o DIR
+      writes the shipped synthetic example: photos/ (DNGs with a real
+      camera's EXIF, rendered markers, PRNU and dark current), SETUP.json
+      and truth.json.
+
+Exit status: 0 on success, 2 on bad input (one line naming the file or the
+field, nothing written).
+"""
+
+
+def _add_capture(commands) -> None:
+    capture = commands.add_parser("capture", help="make a capture directory from your RAW photos (capture init)",
+                                  description=CAPTURE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    actions = capture.add_subparsers(dest="action", metavar="ACTION", required=True, parser_class=_Parser)
+    init = actions.add_parser("init", help="RAW photos + SETUP.json -> a capture directory",
+                              description=CAPTURE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    init.add_argument("photos", nargs="+", metavar="PHOTO", help="RAW files (light and dark frames), e.g. photos/*.dng")
+    init.add_argument("--geometry", required=True, metavar="SETUP.json",
+                      help="what you measured: the light, receiver, patches, occluders, markers and which photo "
+                      "belongs to which pose (docs/photos.md)")
+    init.add_argument("-o", "--output", required=True, metavar="DIR", help="capture directory to create")
+    init.add_argument("--force", action="store_true", help="replace DIR if it exists")
+    init.set_defaults(handler=_capture_init)
+    example = actions.add_parser("example", help="write the shipped synthetic photo example",
+                                 description=CAPTURE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    example.add_argument("-o", "--output", required=True, metavar="DIR", help="example folder to create")
+    example.add_argument("--seed", type=_seed, default=0, metavar="S", help="noise seed (default 0)")
+    example.add_argument("--force", action="store_true", help="replace DIR if it exists")
+    example.set_defaults(handler=_capture_example)
+
+
+def _capture_init(args) -> int:
+    """``capture init``: :func:`shadowfit.capture_init.init_capture`."""
+    from fit.markers import MarkerError
+    from fit.photon_transfer import PhotonTransferError
+    from formats.raw_metadata import RawFileError
+    from formats.setup_file import SetupError
+    from shadowfit.capture_init import InitError, init_capture
+
+    say = lambda message: print(f"{PROG}: capture init: {message}", file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        document = init_capture(args.photos, args.geometry, args.output, force=args.force, say=say)
+    except (InitError, SetupError, RawFileError, MarkerError, PhotonTransferError) as error:
+        raise _CliError(str(error)) from None
+    print(f"{PROG}: wrote {args.output}: {len(document['frames'])} frames in {len(document['poses'])} poses, "
+          f"capture.json (markers detected, gain {document['sensor']['gain_e_per_dn']:.4g} e-/DN, responsivity "
+          f"{'null: camera units' if document['sensor']['responsivity'] is None else 'given'})")
+    return 0
+
+
+def _capture_example(args) -> int:
+    """``capture example``: :func:`data_synth.photo_example.write_photo_example`."""
+    from data_synth.photo_example import write_photo_example
+
+    if Path(args.output).exists() and not args.force:
+        raise _CliError(f"-o/--output {args.output} exists (give --force to replace it)")
+    print(f"{PROG}: capture example: rendering the example photos (about 30 s)", file=sys.stderr, flush=True)
+    directory = write_photo_example(args.output, seed=args.seed, force=args.force)
+    print(f"{PROG}: wrote {directory}: photos/, SETUP.json, truth.json; next: {PROG} capture init "
+          f"{directory}/photos/*.dng --geometry {directory}/SETUP.json -o CAPTURE")
+    return 0
 
 
 LAWS_DESCRIPTION = """\

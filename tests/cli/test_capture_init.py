@@ -1,0 +1,127 @@
+"""``shadowfit capture init`` on the shipped photo example: markers detected, photon-transfer gain,
+camera-units capture, and one-line errors with nothing written."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data_synth.photo_example import write_photo_example
+from fit import load_capture
+from formats.scene_file import scene_from_dict
+from render.camera import look_at, receiver_homography
+from shadowfit.cli import main
+from shadowfit.capture_init import init_capture
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory):
+    return write_photo_example(tmp_path_factory.mktemp("photos") / "example")
+
+
+@pytest.fixture(scope="module")
+def initialised(example, tmp_path_factory):
+    output = tmp_path_factory.mktemp("capture") / "capture"
+    document = init_capture(sorted((example / "photos").glob("*.dng")), example / "SETUP.json", output)
+    return output, document
+
+
+def _photos(example):
+    return [str(p) for p in sorted((example / "photos").glob("*.dng"))]
+
+
+def test_capture_init_writes_a_capture_the_loader_accepts(example, initialised):
+    output, document = initialised
+    truth = json.loads((example / "truth.json").read_text())
+    assert document["sensor"]["responsivity"] is None
+    assert document["camera"]["pixel_mapping"] == "fiducials"
+    assert document["capture_init"]["camera"]["model"] == "NIKON D5100"
+    # exposures read from the files' EXIF rationals
+    exposures = [f["exposure_time_s"] for f in document["frames"]]
+    np.testing.assert_allclose(exposures, [0.01422222, 0.02844444, 0.05688889, 0.02844444, 0.05688889], rtol=1e-6)
+    # intrinsics from the EXIF focal length and focal-plane resolution
+    plan = truth["plan"]["camera"]
+    assert document["camera"]["focal_length_m"] == pytest.approx(plan["focal_length_m"], rel=1e-6)
+    np.testing.assert_allclose(document["camera"]["sensor_size_m"], plan["sensor_size_m"], rtol=1e-6)
+    # photon transfer: the gain within 2 % of the truth (the issue's bound)
+    gain = document["sensor"]["gain_e_per_dn"]
+    assert abs(gain / truth["sensor"]["gain_e_per_dn"] - 1.0) < 0.02, gain
+    assert document["capture_init"]["noise"]["source"] == "photon_transfer"
+    capture = load_capture(output)
+    assert capture.camera_units is not None
+    assert capture.excluded is not None and capture.excluded.any()
+
+
+def test_detected_markers_reproject_within_a_tenth_of_a_pixel(example, initialised):
+    # Against the true camera (truth.json's plan): every layout corner mapped by the fiducial
+    # homography the loader estimates from the detected corners lands within 0.1 px of its true pixel.
+    output, document = initialised
+    truth = json.loads((example / "truth.json").read_text())
+    plan = truth["plan"]["camera"]
+    camera = look_at(plan["position"], plan["look_at"], plan["up"], plan["focal_length_m"], plan["sensor_size_m"],
+                     tuple(plan["resolution"]))
+    capture = load_capture(output)
+    for p, pose in enumerate(truth["poses"]):
+        receiver = scene_from_dict(pose["scene"])[0].receiver
+        true_h = np.asarray(receiver_homography(camera, receiver), np.float64)  # receiver -> pixel
+        st = np.array([f["receiver_st_m"] for f in document["poses"][p]["fiducials"]])
+        true_px = np.c_[st, np.ones(len(st))] @ true_h.T
+        true_px = true_px[:, :2] / true_px[:, 2:]
+        fitted = np.linalg.inv(capture.homographies[p])
+        mapped = np.c_[st, np.ones(len(st))] @ fitted.T
+        mapped = mapped[:, :2] / mapped[:, 2:]
+        error = np.linalg.norm(mapped - true_px, axis=1)
+        assert error.max() < 0.1, (p, error.max())
+        assert len(document["capture_init"]["markers"][p]["markers_used"]) >= 4
+
+
+def test_cli_capture_init_and_its_one_line_errors(example, tmp_path, capsys):
+    assert main(["capture", "init", *_photos(example), "--geometry", str(example / "SETUP.json"),
+                 "-o", str(tmp_path / "ok")]) == 0
+    assert (tmp_path / "ok" / "capture.json").is_file()
+    capsys.readouterr()
+
+    def refused(arguments, pattern, setup=None):
+        geometry = example / "SETUP.json"
+        if setup is not None:
+            geometry = tmp_path / "SETUP-edited.json"
+            geometry.write_text(json.dumps(setup))
+        target = tmp_path / "refused"
+        status = main(["capture", "init", *arguments, "--geometry", str(geometry), "-o", str(target)])
+        err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
+        assert status == 2
+        assert len(err) == 1 and err[0].startswith("shadowfit: error: "), err  # progress lines aside: one error
+        assert pattern in err[0], err[0]
+        assert not target.exists()
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".refused")]
+
+    setup = json.loads((example / "SETUP.json").read_text())
+    wrong = json.loads(json.dumps(setup))
+    wrong["poses"][0]["exposures_s"][1] = 0.02
+    refused(_photos(example), "disagrees with", wrong)
+    refused(_photos(example)[1:], "is not among the", None)
+    not_raw = tmp_path / "notes.dng"
+    not_raw.write_text("not a raw file")
+    renamed = json.loads(json.dumps(setup))
+    renamed["dark_photos"].append("notes.dng")
+    refused(_photos(example) + [str(not_raw)], "notes.dng", renamed)
+    missing = json.loads(json.dumps(setup))
+    refused(_photos(example) + [str(tmp_path / "gone.dng")], "gone.dng", missing)
+    few = json.loads(json.dumps(setup))
+    for placement in few["markers"]["placements"][1:4]:
+        placement["id"] += 20  # the layout no longer names what is printed there: 3 or fewer markers match
+    refused(_photos(example), "a homography needs at least 4 markers", few)
+    bad = json.loads(json.dumps(setup))
+    bad["sensor"] = {"gain_e_per_dn": -1.0, "read_noise_e": 3.0}
+    refused(_photos(example), "setup.sensor.gain_e_per_dn", bad)
+
+
+def test_capture_example_cli_refuses_an_existing_directory(tmp_path, capsys):
+    target = tmp_path / "exists"
+    target.mkdir()
+    assert main(["capture", "example", "-o", str(target)]) == 2
+    assert "exists" in capsys.readouterr().err
