@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from data_synth import markers as markers_module
 from data_synth import realistic, spectral
 from data_synth.dng import DngMetadata, write_dng
 from data_synth.plan import CapturePlan, PlanError
@@ -88,6 +89,10 @@ class Setup:
         fiducial_pixels: per pose, the fiducials' pixel positions, shape (F, 2).
         dark_frames: the lens-capped frames (pose -1), numbered after the
             light frames (their noise keys follow the light frames').
+        marker_pixels: with the plan's markers, per pose their corners'
+            pixel positions (M, 4, 2) [px] in the layout's order; else ().
+        marker_corners_visible: per pose, (M, 4) bool: the corner's line of
+            sight is clear of the occluders; else ().
     """
 
     scene: Scene
@@ -99,6 +104,8 @@ class Setup:
     unknown: tuple[str, ...]
     fiducial_pixels: tuple[np.ndarray, ...]
     dark_frames: tuple[FramePlan, ...] = ()
+    marker_pixels: tuple[np.ndarray, ...] = ()
+    marker_corners_visible: tuple[np.ndarray, ...] = ()
 
 
 def build_camera(plan: CapturePlan, dtype=jnp.float64) -> PinholeCamera:
@@ -137,8 +144,9 @@ def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
     Raises:
         PlanError: a series that does not apply (tilting a point light), a
             camera behind the receiver or not filled by it, fiducials outside
-            the frame or hidden by an occluder, the light in the camera's view, or unknown fields that
-            the light does not have. Nothing is written.
+            the frame or hidden by an occluder, the light in the camera's view, unknown fields that
+            the light does not have, or markers that overlap a patch, are not darker than the
+            receiver or leave the frame. Nothing is written.
     """
     camera = build_camera(plan, dtype)
     try:
@@ -146,6 +154,17 @@ def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
     except ValueError as error:
         raise PlanError(f"plan.series.light_tilt: {error}") from None
     fiducial_pixels = tuple(_check_view(pose, camera, plan, index) for index, pose in enumerate(poses))
+    marker_pixels, marker_visible = (), ()
+    if plan.markers is not None:
+        receiver = scene.receiver
+        try:
+            markers_module.check_on_receiver(plan.markers, receiver.patch_centers, receiver.patch_sizes,
+                                             float(receiver.albedo), "plan.markers")
+        except ValueError as error:
+            raise PlanError(str(error)) from None
+        views = [_marker_view(pose, camera, plan) for pose in poses]
+        marker_pixels = tuple(v[0] for v in views)
+        marker_visible = tuple(v[1] for v in views)
     frames = []
     for index, pose in enumerate(poses):
         exposures = plan.exposures_s if pose.kind == "base" else _series_of(plan, pose.kind).exposures_s
@@ -156,7 +175,7 @@ def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
                  for k, t in enumerate(plan.dark_frames_s))
     return Setup(scene=scene, plan=plan, camera=camera, sensor=build_sensor(plan, dtype), poses=poses,
                  frames=tuple(frames), unknown=unknown_fields(scene, plan), fiducial_pixels=fiducial_pixels,
-                 dark_frames=dark)
+                 dark_frames=dark, marker_pixels=marker_pixels, marker_corners_visible=marker_visible)
 
 
 def _series_of(plan: CapturePlan, kind: str):
@@ -207,6 +226,33 @@ def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int
             raise PlanError(f"plan.fiducials_st_m[{k}] = {_show(plan.fiducials_st_m[k])} m is hidden from the "
                             f"camera by an occluder{where}")
     return pixels
+
+
+def _marker_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan) -> tuple[np.ndarray, np.ndarray]:
+    """The markers' corner pixels (M, 4, 2) [px] in ``pose`` and whether each is seen (M, 4); PlanError
+    unless every marker with its one-cell quiet zone projects into the frame (the receiver plane is
+    unbounded: "on the receiver" is "on the part of it the camera sees", and the detector needs the
+    quiet zone)."""
+    layout = plan.markers
+    receiver = pose.scene.receiver
+    where = "" if pose.kind == "base" else f" at {_pose_name(pose)}"
+    count = len(layout.placements)
+    squares = np.concatenate([markers_module.corners_st(layout), markers_module.quiet_zone_st(layout)])
+    st = jnp.asarray(squares.reshape(-1, 2), camera.position.dtype)
+    world = receiver_points(receiver, st[:, 0], st[:, 1])
+    pixels, depth = (np.asarray(a, np.float64).reshape(2 * count, 4, -1) for a in project(camera, world))
+    nx, ny = camera.resolution
+    for m, placement in enumerate(layout.placements):
+        for corner in range(4):
+            (px, py), z = pixels[count + m, corner], depth[count + m, corner, 0]
+            if not (z > 0.0 and 0.0 <= px <= nx - 1 and 0.0 <= py <= ny - 1):
+                raise PlanError(f"plan.markers.placements[{m}] (id {placement.id}) at "
+                                f"{_show(placement.center_st_m)} m: corner {corner} of its quiet zone projects to "
+                                f"pixel ({px:.1f}, {py:.1f}){where}, outside the {nx} x {ny} px frame (a marker "
+                                f"and its one-cell white margin must be in view)")
+    corners = world[: 4 * count]
+    seen = raytrace.visible(pose.scene.occluders, jnp.broadcast_to(camera.position, corners.shape), corners)
+    return pixels[:count], np.asarray(seen).reshape(count, 4)
 
 
 @jax.jit
@@ -335,13 +381,14 @@ def pose_electron_rate(setup: Setup, pose: int, seed: int, channel, illumination
     (None on the plain centre path), through the plan's rendering path and PSF."""
     plan = setup.plan
     scene = setup.poses[pose].scene
-    if plan.rendering.path == "center" and plan.sensor.psf_sigma_px == 0.0:
+    if plan.rendering.path == "center" and plan.sensor.psf_sigma_px == 0.0 and plan.markers is None:
         rate = _electron_rate(scene, setup.camera, setup.sensor, channel, jnp.asarray(illumination))
         if plan.receiver_cosine_exponent != 1.0:
             rate = rate * non_lambertian_factor(scene, setup.camera, plan.receiver_cosine_exponent)
         return np.asarray(rate), None
+    markers = None if plan.markers is None else markers_module.marker_raster(plan.markers, setup.camera.position.dtype)
     image = realistic.render_pose(scene, setup.camera, plan.rendering, plan.sensor.psf_sigma_px,
-                                  plan.receiver_cosine_exponent, seed, pose, light_center(scene))
+                                  plan.receiver_cosine_exponent, seed, pose, light_center(scene), markers)
     rate = mean_electrons(setup.sensor, jnp.asarray(image.radiance), 1.0, channel, jnp.asarray(illumination))
     return np.asarray(rate), (None if plan.rendering.path == "center" else image.edge_pixels)
 
@@ -556,6 +603,8 @@ def capture_document(setup: Setup, has_flat_field: bool) -> dict:
         "poses": poses,
         "frames": frames,
     }
+    if plan.markers is not None:  # the layout only: the fitter finds the markers in the frames (fit/markers.py)
+        document["markers"] = plan.markers.to_dict()
     if setup.dark_frames:
         document["dark_frames"] = [
             {"file": f.file, "exposure_time_s": f.exposure_time_s, "iso": s.iso,
@@ -594,13 +643,20 @@ def truth_document(setup: Setup, seed: int, plan_data: dict | None, edge_pixels:
     hot_index, hot_offset = hot_pixels(setup, seed)
     dark_index, dark_rate = dark_current_hot_pixels(setup, seed)
     nx, _ = setup.camera.resolution
+    poses = [{"index": k, "series": p.kind, "value": p.value, "scene": scene_to_dict(p.scene)}
+             for k, p in enumerate(setup.poses)]
+    if setup.plan.markers is not None:
+        for k, pose in enumerate(poses):
+            pose["markers"] = [
+                {"id": placement.id, "corners_px": setup.marker_pixels[k][m].tolist(),
+                 "corners_visible": [bool(v) for v in setup.marker_corners_visible[k][m]]}
+                for m, placement in enumerate(setup.plan.markers.placements)]
     return {
         "format_version": FORMAT_VERSION,
         "kind": "shadowfit.truth",
         "seed": seed,
         "scene": scene_to_dict(setup.scene),
-        "poses": [{"index": k, "series": p.kind, "value": p.value, "scene": scene_to_dict(p.scene)}
-                  for k, p in enumerate(setup.poses)],
+        "poses": poses,
         "sensor": {**dataclasses.asdict(s), "responsivity": [float(k) for k in np.asarray(setup.sensor.responsivity)],
                    "pixel_area_m2": setup.plan.camera.pixel_area_m2},
         "hot_pixels": {"rows": (hot_index // nx).tolist(), "cols": (hot_index % nx).tolist(),

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from data_synth.markers import MarkerLayout, layout_from_dict
 from render.bayer import CFA_PATTERNS
 from render.sensor import max_dn
 from formats import fields
@@ -181,6 +182,8 @@ class CapturePlan:
             null in capture.json); None: the light's emission and size and
             the receiver's albedo (see :func:`data_synth.capture.unknown_fields`).
         write_tiff: also write linear 16-bit TIFF copies of the frames.
+        markers: ArUco markers printed on the receiver (docs/markers.md), or
+            None. They are rendered but not part of capture.json's scene.
         receiver_cosine_exponent: m [1]; 1 is a Lambertian receiver. Otherwise
             a deliberately non-Lambertian one, to test the cosine-law check:
             its outgoing radiance is multiplied by cos(theta_c)^(m - 1),
@@ -203,6 +206,7 @@ class CapturePlan:
     write_tiff: bool = False
     receiver_cosine_exponent: float = 1.0
     description: str = ""
+    markers: MarkerLayout | None = None
 
 
 def load_plan(path) -> tuple[CapturePlan, dict]:
@@ -246,7 +250,7 @@ def _plan(data) -> CapturePlan:
                        optional=("format_version", "description", "sensor", "series", "fiducials_st_m",
                                  "hot_pixel_fraction", "unknown", "write_tiff",
                                  "receiver_cosine_exponent", "dark_current_hot_pixel_fraction",
-                                 "dark_current_hot_pixel_rate_e_per_s", "dark_frames", "rendering"))
+                                 "dark_current_hot_pixel_rate_e_per_s", "dark_frames", "rendering", "markers"))
     if "format_version" in data:
         version = data["format_version"]
         if isinstance(version, bool) or version != FORMAT_VERSION:
@@ -281,6 +285,7 @@ def _plan(data) -> CapturePlan:
         raise PlanError(f"plan.receiver_cosine_exponent must be in (0, 10], got {fields.show(exponent)}")
     bracket = _exposures(data["exposures_s"], "plan.exposures_s")
     listed = [_series(kind, series[kind], f"plan.series.{kind}") for kind in SERIES_KINDS if kind in series]
+    markers = layout_from_dict(data["markers"], "plan.markers") if "markers" in data else None
     return CapturePlan(
         camera=camera,
         sensor=_sensor(data.get("sensor", {}), "plan.sensor"),
@@ -288,7 +293,7 @@ def _plan(data) -> CapturePlan:
         series=tuple(s if s.exposures_s else dataclasses.replace(s, exposures_s=bracket) for s in listed),
         fiducials_st_m=fiducials_st, hot_pixel_fraction=hot, dark_current_hot_pixel_fraction=dark_hot,
         dark_current_hot_pixel_rate_e_per_s=rates, dark_frames_s=dark_frames, rendering=rendering, unknown=unknown,
-        write_tiff=write_tiff, receiver_cosine_exponent=exponent, description=description,
+        write_tiff=write_tiff, receiver_cosine_exponent=exponent, description=description, markers=markers,
     )
 
 

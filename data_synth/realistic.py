@@ -27,6 +27,11 @@ fitter may carry:
   [0, nx) are valid rays), is blurred by
   ``scipy.ndimage.gaussian_filter(sigma, truncate=4)`` and cropped, so the
   border pixels see the scene beyond the frame.
+* **Printed markers** (``markers``, :mod:`data_synth.markers`): a sample on a
+  black cell of an ArUco marker sees ``black_albedo`` instead of the
+  receiver's albedo and has its own label (-3), so the marker edges are edge
+  pixels and get the E x E average like a patch border (the cells may be
+  turned by any angle, which the receiver's axis-aligned patches cannot).
 * **Monte Carlo** (``path="monte_carlo"``): the same footprint sampling, with
   the irradiance of every footprint point from
   :func:`render.montecarlo.irradiance_mc` instead of the exact
@@ -47,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.ndimage
 
+from data_synth.markers import MarkerRaster, black_at
 from data_synth.plan import RenderingPlan
 from render.camera import PinholeCamera, pixel_to_receiver
 from render.irradiance import radiance_from_irradiance
@@ -62,6 +68,7 @@ CHUNK_POINTS = 2**18  # footprint points per call at most; every call of a pose 
 CURVATURE_TOLERANCE = 2e-5  # [1] of the pose's largest radiance: estimated midpoint-rule error that flags a pixel
 NOT_SEEN = -2.0  # label of a sample that sees an occluder or misses the receiver plane
 BARE_RECEIVER = -1.0  # label of a sample on the receiver outside every patch (patch k has label k)
+MARKER_BLACK = -3.0  # label of a sample on a black cell of a printed marker (data_synth.markers)
 
 # Measured (see docs/capture.md, "Rendering") on the default capture scene through the demo camera
 # (128 x 96 px, the default plan's field of view: about 6 mm of receiver per pixel), poses base,
@@ -120,7 +127,7 @@ def label_receiver(scene: Scene):
 
 @functools.partial(jax.jit, static_argnames=("exponent", "mc_method", "mc_samples"))
 def sample_radiance(scene: Scene, camera: PinholeCamera, x, y, light_center, key, exponent: float = 1.0,
-                    mc_method: str | None = None, mc_samples: int = 0):
+                    mc_method: str | None = None, mc_samples: int = 0, markers: MarkerRaster | None = None):
     """Radiance [W/(m^2 sr)] and label of the lines of sight through pixel coordinates (x, y) [px].
 
     Args:
@@ -134,14 +141,17 @@ def sample_radiance(scene: Scene, camera: PinholeCamera, x, y, light_center, key
         mc_method: None for the exact irradiance, else a
             :mod:`render.montecarlo` method (static).
         mc_samples: light samples per point for ``mc_method`` (static).
+        markers: printed markers (:func:`data_synth.markers.marker_raster`),
+            or None: their black cells have the albedo ``black_albedo``
+            instead of the receiver's.
 
     Returns:
         (L, label): L as :func:`render.measurement.pixel_radiance` gives it
         (times cos(theta_c)^(m - 1)); label -2 where the receiver is not
-        seen, -1 on the bare receiver, k on patch k.
+        seen, -1 on the bare receiver, k on patch k, -3 on a marker's black.
     """
     receiver = scene.receiver
-    _, points, hits = pixel_to_receiver(camera, receiver, x, y)
+    st, points, hits = pixel_to_receiver(camera, receiver, x, y)
     points = jnp.where(hits[..., None], points, receiver.origin)
     if mc_method is None:
         radiance, seen = pixel_radiance(scene, camera, x, y)
@@ -155,6 +165,11 @@ def sample_radiance(scene: Scene, camera: PinholeCamera, x, y, light_center, key
         lit = hits & (cosine > 0.0)
         radiance = radiance * jnp.where(lit, jnp.where(lit, cosine, 1.0) ** (exponent - 1.0), 1.0)
     label = jnp.where(seen, albedo_at(label_receiver(scene), points), NOT_SEEN)
+    if markers is not None:  # printed black: the albedo rho replaced by black_albedo (markers avoid the patches)
+        black = seen & black_at(markers, jnp.where(hits[..., None], st, 0.0))
+        rho = albedo_at(receiver, points)
+        radiance = jnp.where(black, radiance * (markers.black_albedo / jnp.where(rho > 0.0, rho, 1.0)), radiance)
+        label = jnp.where(black, MARKER_BLACK, label)
     return radiance, label
 
 
@@ -207,7 +222,8 @@ def curved_mask(values: np.ndarray, samples: int, tolerance: float) -> np.ndarra
 
 
 def render_pose(scene: Scene, camera: PinholeCamera, rendering: RenderingPlan, psf_sigma_px: float = 0.0,
-                exponent: float = 1.0, seed: int = 0, pose: int = 0, light_center=None) -> PoseRadiance:
+                exponent: float = 1.0, seed: int = 0, pose: int = 0, light_center=None,
+                markers: MarkerRaster | None = None) -> PoseRadiance:
     """A pose's radiance image through the plan's rendering path and PSF.
 
     Args:
@@ -219,6 +235,7 @@ def render_pose(scene: Scene, camera: PinholeCamera, rendering: RenderingPlan, p
         exponent: the receiver's cosine exponent m [1].
         seed, pose: select the jitter and Monte Carlo streams.
         light_center: the light's centre [m] (needed when exponent != 1).
+        markers: printed markers on the receiver, or None (see :func:`sample_radiance`).
 
     Returns:
         :class:`PoseRadiance`.
@@ -237,7 +254,8 @@ def render_pose(scene: Scene, camera: PinholeCamera, rendering: RenderingPlan, p
     def sample(x, y):
         key = jax.random.fold_in(base_key, next(calls))
         value, label = sample_radiance(scene, camera, jnp.asarray(x, dtype), jnp.asarray(y, dtype), light_center,
-                                       key, exponent=float(exponent), mc_method=mc[0], mc_samples=mc[1])
+                                       key, exponent=float(exponent), mc_method=mc[0], mc_samples=mc[1],
+                                       markers=markers)
         return np.asarray(value, np.float64), np.asarray(label)
 
     columns = np.arange(-pad, nx + pad, dtype=np.float64)
