@@ -537,7 +537,8 @@ def _responsivity(sensor_doc) -> np.ndarray | None:
 
 def _fiducial_homographies(document) -> np.ndarray:
     """Each pose's projective map pixel (x, y) -> receiver (s, t) [m] from its fiducials
-    (pixel_xy -> receiver_st_m), estimated by scikit-image, (P, 3, 3)."""
+    (pixel_xy -> receiver_st_m): scikit-image's normalised DLT, then least squares on the pixel
+    residuals (:func:`fit.mapping_uncertainty.homography_fit`), (P, 3, 3)."""
     from skimage.transform import ProjectiveTransform  # only captures mapped by fiducials need it
 
     out = []
@@ -559,7 +560,11 @@ def _fiducial_homographies(document) -> np.ndarray:
         if not transform:
             raise CaptureError(f"{CAPTURE_FILE}: poses[{p}].fiducials: no projective transform fits them "
                                f"(three or more on one line?)")
-        out.append(np.asarray(transform.params, np.float64))
+        # refined by least squares on the pixel residuals (the DLT minimises an algebraic error)
+        from fit.mapping_uncertainty import homography_fit
+
+        refined = homography_fit(st, pixel).pixel_from_receiver
+        out.append(np.linalg.inv(refined) / np.linalg.inv(refined)[2, 2])
     return np.stack(out)
 
 

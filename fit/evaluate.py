@@ -336,15 +336,28 @@ class PoseByPose:
         gradient = np.zeros(self.size)
         residuals = np.empty(self._weight.shape)
         for k, p in enumerate(self._poses):
-            value, derivative = self._seen(theta, p, everything=False, tangents=True)
-            frames = self._frames[p]
-            scale = self._scale[frames]
-            residuals[frames] = self._whitened_signal[frames] - scale * value
-            curvature = np.sum(scale**2, axis=0)  # A_p
-            normal += derivative.T @ (curvature[:, None] * derivative)
-            gradient -= derivative.T @ np.sum(scale * residuals[frames], axis=0)  # -dL^T U_p
+            pose_normal, pose_gradient, residuals[self._frames[p]] = self.pose_normal_equations(theta, p)
+            normal += pose_normal
+            gradient += pose_gradient
             self._report(k)
         return normal, gradient, residuals.ravel()
+
+    def pose_normal_equations(self, theta, p: int):
+        """Pose p's share of :meth:`normal_equations`: (J_p^T J_p (P, P), J_p^T r_p (P,), its frames'
+        residuals (F_p, N)), float64."""
+        value, derivative = self._seen(theta, p, everything=False, tangents=True)
+        frames = self._frames[p]
+        scale = self._scale[frames]
+        residuals = self._whitened_signal[frames] - scale * value
+        curvature = np.sum(scale**2, axis=0)  # A_p
+        normal = derivative.T @ (curvature[:, None] * derivative)
+        gradient = -(derivative.T @ np.sum(scale * residuals, axis=0))  # -dL^T U_p
+        return normal, gradient, residuals
+
+    def with_homographies(self, homographies) -> "PoseByPose":
+        """The same problem with other fiducial homographies (pixel -> receiver, (P, 3, 3)); its own memo."""
+        data = dataclasses.replace(self.data, homographies=jnp.asarray(homographies, self.data.x.dtype))
+        return dataclasses.replace(self, data=data, memo={})
 
     def _report(self, k: int) -> None:
         if self.progress is not None:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-from fit import evaluate, goodness, model, outliers
+from fit import evaluate, goodness, mapping_uncertainty, model, outliers
 from fit.binning import straddling_blocks
 from fit.capture_file import PLACEHOLDER, SATURATION_MARGIN_DN, Capture, binned  # noqa: F401  (PLACEHOLDER: public here too)
 from fit.identify import diagnose
@@ -515,8 +515,35 @@ def _fit(capture: Capture, free, solver, start=None, max_iterations=MAX_ITERATIO
                                           region_maps(capture, result.scenes))
         result = dataclasses.replace(result, model_mismatch=goodness.verdict(
             result.chi2, result.dof, where, scaled=not noise_known or not noise_known_exactly))
+    if capture.pixel_mapping == "fiducials" and isinstance(problem, evaluate.PoseByPose) \
+            and measured_by.kind == "footprint" and np.all(np.isfinite(result.covariance_theta)):
+        result = with_mapping_uncertainty(result, capture, problem)
     timings["covariance"] = time.perf_counter() - clock
     return result
+
+
+def with_mapping_uncertainty(result: FitResult, capture: Capture, problem) -> FitResult:
+    """The result with the fiducial homographies' uncertainty added to its covariance
+    (:mod:`fit.mapping_uncertainty`); ``data["fiducial_mapping"]`` gets the error budget."""
+    fits = mapping_uncertainty.pose_homography_fits(capture.document)
+    if not any(np.any(f.covariance) for f in fits):
+        return result
+    share, poses = mapping_uncertainty.mapping_covariance(problem, result.theta, np.asarray(capture.homographies),
+                                                         fits)
+    covariance = result.covariance_theta + share
+    sigma = np.sqrt(np.diag(covariance))
+    statistical, mapping, errors = {}, {}, {}
+    for name in result.layout.names:
+        sl = result.layout.slices[name]
+        jacobian = model.natural_jacobian(name, result.theta[sl])
+        errors[name] = jacobian * sigma[sl]
+        statistical[name] = (jacobian * np.sqrt(np.diag(result.covariance_theta))[sl]).tolist()
+        mapping[name] = (jacobian * np.sqrt(np.diag(share))[sl]).tolist()
+    data = dict(result.data or {})
+    data["fiducial_mapping"] = {"standard_errors_statistical": statistical, "standard_errors_mapping": mapping,
+                                "poses": poses}
+    return dataclasses.replace(result, covariance_theta=covariance, standard_errors=errors,
+                               correlation=covariance / np.outer(sigma, sigma), data=data)
 
 
 def kink_free(capture: Capture, scenes, measurement: model.Measurement) -> np.ndarray:
