@@ -1,7 +1,7 @@
 """Printed ArUco markers found in rendered raw frames: corners, homography, outliers, masks.
 
 One synthetic capture (module fixture, 256 x 192 px RGGB, 8 markers of
-DICT_4X4_50 at rotations 0, 90, 37, 180, -90, 15, 0 and 60 deg, 26 to 32 px
+DICT_4X4_50 at rotations 0, 90, 37, 180, -90, 15, 0 and 60 deg, 24 to 33 px
 wide; hot pixels, PRNU, a two-exposure base pose and a receiver-tilt pose)
 is written through ``data_synth.capture.write_capture`` and read back with
 rawpy. truth.json holds the true corners, so:
@@ -155,7 +155,7 @@ def test_corners_and_homography_within_a_tenth_of_a_pixel(capture, n):
     assert reprojection_of_truth(capture, n, fit).max() < CORNER_TOLERANCE_PX
     product = fit.receiver_from_pixel @ fit.pixel_from_receiver  # both scaled to H[2, 2] = 1
     np.testing.assert_allclose(product / product[2, 2], np.eye(3), atol=1e-9)
-    assert all(d.cell_px > 4.0 for d in detections)  # the borders are 4.1 to 5.3 px wide here
+    assert all(3.9 < d.cell_px < 5.5 for d in detections)  # the borders are 4.0 to 5.2 px wide here
 
 
 def test_ids_and_corner_order_fit_no_other_symmetry(capture):
