@@ -112,12 +112,33 @@ def test_cli_capture_init_and_its_one_line_errors(example, tmp_path, capsys):
     missing = json.loads(json.dumps(setup))
     refused(_photos(example) + [str(tmp_path / "gone.dng")], "gone.dng", missing)
     few = json.loads(json.dumps(setup))
-    for placement in few["markers"]["placements"][1:4]:
-        placement["id"] += 20  # the layout no longer names what is printed there: 3 or fewer markers match
+    for placement in few["markers"]["placements"][1:5]:
+        placement["id"] += 20  # the layout no longer names what is printed there: 3 of 7 markers match
     refused(_photos(example), "a homography needs at least 4 markers", few)
     bad = json.loads(json.dumps(setup))
     bad["sensor"] = {"gain_e_per_dn": -1.0, "read_noise_e": 3.0}
     refused(_photos(example), "setup.sensor.gain_e_per_dn", bad)
+
+
+def test_the_example_fits_to_the_truth_in_camera_units(example, initialised, tmp_path):
+    # The end-to-end check: markers detected (not typed), intrinsics from the EXIF, gain by
+    # photon transfer, responsivity null. Size and albedo within 3 sigma of the truth, the emission
+    # in camera units within 3 sigma of truth x true responsivity / true gain, in every channel.
+    from shadowfit.pipeline import FitOptions, fit_directory
+
+    output, _ = initialised
+    outcome = fit_directory(output, tmp_path / "RESULT.json",
+                            FitOptions(truth=str(example / "truth.json"), model_selection=False))
+    document = outcome.document
+    assert document["converged"] and document["model_mismatch"] is None, document["reduced_chi2"]
+    for name in ("radiance", "size", "albedo"):
+        entry = document["parameters"][name]
+        assert np.all(np.abs(entry["pull"]) < 3.0), (name, entry)
+    assert document["parameters"]["radiance"]["unit"] == "DN/s"
+    per_channel = document["camera_units"]["radiance"]
+    assert np.all(np.abs(per_channel["pull"]) < 3.0), per_channel
+    budget = document["data"]["fiducial_mapping"]
+    assert all(p["contributes"] for p in budget["poses"])
 
 
 def test_capture_example_cli_refuses_an_existing_directory(tmp_path, capsys):
