@@ -702,9 +702,10 @@ def _margin(level, r, selector_variance, theta):
 def _bin_pair(index, d, selector, mean_a, scale):
     """Equal-count bins of the pair's usable pixels along ``selector`` (an estimate of mu_a whose
     noise is independent of that of d), each sigma-clipped (:func:`_clipped_bin`, ``scale`` the
-    standard deviation of each d [DN] from the line): per bin (kept pixel indices,
-    their squared residuals about the bin's mean of d [DN^2], variance of d [DN^2], mean of the pair's
-    own estimate ``mean_a`` [DN], the number of pixels the clipping rejected)."""
+    standard deviation of each d [DN] from the line): per bin (kept pixel indices, their squared
+    residuals about the bin's mean of d less their variances from the line, centred over the bin
+    [DN^2] (for the covariance), variance of d [DN^2], mean of the pair's own estimate ``mean_a``
+    [DN], the number of pixels the clipping rejected)."""
     order = index[np.argsort(selector[index], kind="stable")]
     count = min(MAX_BINS_PER_PAIR, max(1, order.size // PIXELS_PER_BIN))
     out = []
@@ -714,7 +715,10 @@ def _bin_pair(index, d, selector, mean_a, scale):
             continue
         kept = members[keep]
         residual = d[kept] - d[kept].mean()
-        out.append((kept, residual**2 / TRUNCATION, variance, float(mean_a[kept].mean()), int((~keep).sum())))
+        # each pixel's share of the bin's variance about its own expected value (the line at its level):
+        # a bin's pixels have different variances (a range of signal), which are no noise of the bin
+        excess = residual**2 / TRUNCATION - scale[kept] ** 2
+        out.append((kept, excess - excess.mean(), variance, float(mean_a[kept].mean()), int((~keep).sum())))
     return out
 
 
@@ -723,11 +727,11 @@ def _line(binned, t, pixels):
     the fitted line; the covariance summed over pixels (pairs that share a frame are correlated)."""
     rows, y, n, owners = [], [], [], []
     for pair, r, bins, _ in binned:
-        for kept, squares, variance, mean, *_ in bins:
+        for kept, excess, variance, mean, *_ in bins:
             rows.append(((r + r * r) * mean, 1.0 + r * r))
             y.append(variance)
             n.append(kept.size)
-            owners.append((kept, squares))
+            owners.append((kept, excess))
     if len(y) < MIN_BINS:
         total = sum(size for *_, size in binned)
         raise PhotonTransferError(f"too few unclipped pixels for photon transfer: {total} pixel pairs usable in "
@@ -754,8 +758,10 @@ def _line(binned, t, pixels):
         predicted = fitted
     A = inverse @ (X.T * w)  # (2, K): theta = A y
     influence = np.zeros((pixels, 2))
-    for k, (kept, squares) in enumerate(owners):
-        influence[kept] += np.outer((squares - y[k]) / (n[k] - 1.0), A[:, k])  # a bin holds a pixel once
+    used = np.zeros(pixels, bool)
+    for k, (kept, excess) in enumerate(owners):
+        influence[kept] += np.outer(excess / (n[k] - 1.0), A[:, k])  # a bin holds a pixel once
+        used[kept] = True
     covariance = influence.T @ influence
     chi_square = float(np.sum(w * (y - X @ theta) ** 2))
     dof = len(y) - 2
@@ -769,8 +775,7 @@ def _line(binned, t, pixels):
                                  weight=w[k:k + m].copy(), count=n[k:k + m].astype(int),
                                  rejected=int(sum(b[4] for b in bins))))
         k += m
-    used = int(np.count_nonzero(np.any(influence != 0.0, axis=1)))
-    return theta, covariance, chi_square, dof, tuple(points), used
+    return theta, covariance, chi_square, dof, tuple(points), int(np.count_nonzero(used))
 
 
 def _not_separable(X, theta=None, covariance=None) -> PhotonTransferError:
