@@ -126,6 +126,23 @@ def true_value(name: str, truth: dict):
     return None
 
 
+EMISSION_LIKE = ("radiance", "intensity", "flux", "albedo_x_radiance")
+
+
+def _camera_units_factor(truth: dict | None, channel: int = 1):
+    """k_c / g of truth.json's sensor (channel 1: green), or None where it holds no responsivity."""
+    sensor = (truth or {}).get("sensor") or {}
+    k, gain = sensor.get("responsivity"), sensor.get("gain_e_per_dn")
+    if truth is None or k is None or gain is None:
+        return None
+    return float(k[channel]) / float(gain)
+
+
+def _channel_truth(name: str, truth: dict, channel: int):
+    true, factor = true_value(name, truth), _camera_units_factor(truth, channel)
+    return None if true is None or factor is None else true * factor
+
+
 def _component(value, index, count):
     if isinstance(value, list):
         return value[index] if index < len(value) else None
@@ -144,11 +161,17 @@ def parameter_rows(result: dict, truth: dict | None) -> list[dict]:
     value and pull (value - true) / standard error where known (from ``truth`` if given, else from
     RESULT.json's own ``true``)."""
     rows = []
+    camera = result.get("camera_units")
+    # In camera units (sensor.responsivity null) the emission-like values are k_G / g times the
+    # physical ones: truth.json's sensor (responsivity, gain) converts its truth alike.
+    to_camera = _camera_units_factor(truth) if camera else 1.0
 
     def add(name, role, entry, identifiable=True):
         values = entry["value"] if isinstance(entry["value"], list) else [entry["value"]]
         errors = entry.get("standard_error")
         true = true_value(name, truth) if truth is not None else entry.get("true")
+        if camera and truth is not None and name in EMISSION_LIKE:
+            true = None if true is None or to_camera is None else true * to_camera
         for index, value in enumerate(values):
             error = _component(errors, index, len(values))
             true_i = _component(true, index, len(values))
@@ -160,6 +183,15 @@ def parameter_rows(result: dict, truth: dict | None) -> list[dict]:
 
     for name, entry in result["parameters"].items():
         add(name, "fitted", entry, entry.get("identifiable", True))
+    for name in ("radiance", "intensity"):  # every channel's camera-unit emission
+        if camera and name in camera:
+            per_channel = camera[name]
+            for c, channel in enumerate(per_channel["channels"]):
+                true = per_channel.get("true", [None] * 3)[c] if truth is None else _channel_truth(name, truth, c)
+                value, error = per_channel["value"][c], per_channel["standard_error"][c]
+                rows.append({"name": f"{name} ({channel})", "parameter": name, "index": c, "role": "derived",
+                             "value": value, "standard_error": error, "unit": per_channel.get("unit", ""),
+                             "true": true, "pull": _pull(value, true, error), "identifiable": True})
     for group, role in (("combinations", "combination"), ("derived", "derived"), ("fixed", "fixed")):
         for name, entry in (result.get(group) or {}).items():
             add(name, role, entry)

@@ -139,6 +139,12 @@ def test_the_example_fits_to_the_truth_in_camera_units(example, initialised, tmp
     assert np.all(np.abs(per_channel["pull"]) < 3.0), per_channel
     budget = document["data"]["fiducial_mapping"]
     assert all(p["contributes"] for p in budget["poses"])
+    # the report converts truth.json's radiance into camera units too
+    from reports.sections import parameter_rows
+
+    rows = {r["name"]: r for r in parameter_rows(document, json.loads((example / "truth.json").read_text()))}
+    for name in ("radiance", "radiance (R)", "radiance (G)", "radiance (B)", "intensity", "flux"):
+        assert rows[name]["pull"] is not None and abs(rows[name]["pull"]) < 3.0, rows[name]
 
 
 def test_capture_example_cli_refuses_an_existing_directory(tmp_path, capsys):
