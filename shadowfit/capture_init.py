@@ -11,8 +11,10 @@ CFA pattern, levels: :mod:`formats.raw_metadata`); the rest is measured from the
   loader (capture.json ``markers``);
 * the conversion gain and read noise by photon transfer where SETUP.json does not give them
   (:func:`fit.photon_transfer.estimate_gain`: pairs of frames of one pose);
-* the intrinsics for the cos^4 falloff from the EXIF focal length and focal-plane resolution
-  (or SETUP.json's camera section);
+* the intrinsics for the cos^4 falloff and the occluded-view mask: the focal length in pixels
+  from the markers' homographies (:mod:`fit.intrinsics`, Zhang's constraints) where they
+  determine it to 1 %, else from the EXIF focal length and focal-plane resolution (or
+  SETUP.json's camera section); both are recorded;
 * the responsivity stays null unless SETUP.json gives it: the fit then reports the emission in
   camera units (:mod:`fit.camera_units`).
 
@@ -36,6 +38,8 @@ from formats.raw_metadata import RawFileError, read_raw_mosaic
 from formats.setup_file import SERIES_UNITS, load_setup
 from render.bayer import CFA_PATTERNS
 
+MARKERS_FOCAL_RTOL = 0.01  # [1]: the markers' focal length is used where its standard error is below this share
+NOMINAL_PITCH_M = 1e-6  # m: the pixel pitch written where no file or setup gives one (only f / pitch is used)
 EXPOSURE_RTOL = 1e-3  # [1]: a file's exposure and SETUP.json's must agree this well (1/3 s vs 0.333 s passes)
 SATURATION_MARGIN_DN = 2.0  # DN: as fit.capture_file
 FORMAT_VERSION = 1
@@ -116,6 +120,7 @@ def init_capture(photos, setup_path, output, force: bool = False, say=None) -> d
                               "reprojection_max_px": fit.max_px})
         say(f"pose {pose.index}: {len(fit.ids)} of {len(layout.ids)} markers, reprojection rms {fit.rms_px:.3f} px, "
             f"max {fit.max_px:.3f} px")
+    camera, intrinsics = _markers_focal(camera, intrinsics, poses_doc, first, say)
     gain, read_noise, noise_source = _noise(setup, frames, white, black)
     if noise_source != "setup":
         say(f"photon transfer: {noise_source.summary()}")
@@ -184,19 +189,20 @@ def _consistent(meta, first, path):
     return first
 
 
-def _intrinsics(setup, meta, setup_path) -> tuple[dict, dict]:
+def _intrinsics(setup, meta, setup_path) -> tuple[dict | None, dict]:
+    """The camera section from SETUP.json or the EXIF; (None, {...}) where neither gives both the
+    focal length and the sensor size (the markers must then give the focal length in pixels)."""
     focal = setup.camera.get("focal_length_m", meta.focal_length_m)
     focal_source = "setup" if "focal_length_m" in setup.camera else "exif"
-    if focal is None:
-        raise InitError(f"{meta.path}: no EXIF FocalLength; give camera.focal_length_m [m] in {setup_path}")
     size = setup.camera.get("sensor_size_m")
     size_source = "setup"
     if size is None:
         size = meta.sensor_size_m()
         size_source = "exif focal-plane resolution"
-    if size is None:
-        raise InitError(f"{meta.path}: no EXIF FocalPlaneXResolution / FocalPlaneYResolution; give "
-                        f"camera.sensor_size_m [m] in {setup_path}")
+    if focal is None or size is None:
+        return None, {"focal_length_source": None, "sensor_size_source": None, "fx_px": None,
+                      "principal_point_px": [(meta.width_px - 1) / 2, (meta.height_px - 1) / 2],
+                      "use": "the cos^4 falloff and the occluded-view mask only"}
     camera = {"model": "pinhole", "pixel_mapping": "fiducials", "position_m": None, "look_at_m": None, "up": None,
               "focal_length_m": float(focal), "sensor_size_m": [float(v) for v in size],
               "resolution_px": [meta.width_px, meta.height_px]}
@@ -204,7 +210,53 @@ def _intrinsics(setup, meta, setup_path) -> tuple[dict, dict]:
     return camera, {"focal_length_m": float(focal), "focal_length_source": focal_source,
                     "sensor_size_m": [float(v) for v in size], "sensor_size_source": size_source,
                     "fx_px": fx, "principal_point_px": [(meta.width_px - 1) / 2, (meta.height_px - 1) / 2],
-                    "use": "the cos^4 falloff only: the markers' homography maps pixels to the receiver"}
+                    "use": "the cos^4 falloff and the occluded-view mask only: the markers' homography maps "
+                           "pixels to the receiver"}
+
+
+def _markers_focal(camera, intrinsics, poses_doc, meta, say):
+    """The focal length [px] the markers' homographies give (:mod:`fit.intrinsics`), used where it is
+    determined to MARKERS_FOCAL_RTOL (else the EXIF's or SETUP.json's), both recorded."""
+    from fit.intrinsics import IntrinsicsError, focal_from_homographies
+    from fit.mapping_uncertainty import homography_fit
+
+    nx, ny = meta.width_px, meta.height_px
+    fits = [homography_fit([f["receiver_st_m"] for f in pose["fiducials"]], [f["pixel_xy"] for f in pose["fiducials"]])
+            for pose in poses_doc]
+    try:
+        estimate = focal_from_homographies([f.pixel_from_receiver for f in fits], ((nx - 1) / 2, (ny - 1) / 2),
+                                           [f.covariance for f in fits], (nx, ny))
+    except IntrinsicsError as error:
+        if camera is None:
+            raise InitError(str(error)) from None
+        intrinsics["markers_focal_px"] = None
+        say(f"intrinsics: {error}; keeping the {intrinsics['focal_length_source']} focal length")
+        return camera, intrinsics
+    intrinsics["markers_focal_px"] = {"value": estimate.focal_px, "standard_error": estimate.standard_error_px}
+    determined = estimate.standard_error_px < MARKERS_FOCAL_RTOL * estimate.focal_px
+    if camera is None and not determined:
+        raise InitError(f"the markers give the focal length only to {estimate.standard_error_px:.3g} px of "
+                        f"{estimate.focal_px:.4g} px and the files give none: give camera.focal_length_m and "
+                        f"camera.sensor_size_m in SETUP.json")
+    if camera is None:  # no EXIF intrinsics: a nominal 1 um pitch; only f / pitch matters
+        pitch = NOMINAL_PITCH_M
+        camera = {"model": "pinhole", "pixel_mapping": "fiducials", "position_m": None, "look_at_m": None, "up": None,
+                  "focal_length_m": estimate.focal_px * pitch, "sensor_size_m": [nx * pitch, ny * pitch],
+                  "resolution_px": [nx, ny]}
+        intrinsics.update(focal_length_source="markers", sensor_size_source="nominal 1 um pitch (only f / pitch is used)")
+    elif determined:
+        exif_px = intrinsics["fx_px"]
+        if abs(exif_px - estimate.focal_px) > max(3.0 * estimate.standard_error_px, 0.02 * estimate.focal_px):
+            say(f"intrinsics: the markers give f = {estimate.focal_px:.5g} +- {estimate.standard_error_px:.2g} px, "
+                f"the {intrinsics['focal_length_source']} focal length and sensor size {exif_px:.5g} px; using the "
+                f"markers'")
+        camera = {**camera, "focal_length_m": estimate.focal_px * camera["sensor_size_m"][0] / nx,
+                  "sensor_size_m": [camera["sensor_size_m"][0], camera["sensor_size_m"][0] * ny / nx]}
+        intrinsics["focal_length_source"] = "markers (Zhang's constraints on the homographies; square pixels)"
+    intrinsics["fx_px"] = camera["focal_length_m"] * nx / camera["sensor_size_m"][0]
+    say(f"intrinsics: f = {intrinsics['fx_px']:.5g} px ({intrinsics['focal_length_source']}); markers "
+        f"{estimate.focal_px:.5g} +- {estimate.standard_error_px:.2g} px")
+    return camera, intrinsics
 
 
 def _noise(setup, frames, white, black):

@@ -15,6 +15,7 @@ from fit import load_capture
 from formats.scene_file import scene_from_dict
 from render.camera import look_at, receiver_homography
 from shadowfit.cli import main
+from formats.raw_metadata import read_raw_mosaic
 from shadowfit.capture_init import init_capture
 
 
@@ -45,8 +46,14 @@ def test_capture_init_writes_a_capture_the_loader_accepts(example, initialised):
     np.testing.assert_allclose(exposures, [0.01422222, 0.02844444, 0.05688889, 0.02844444, 0.05688889], rtol=1e-6)
     # intrinsics from the EXIF focal length and focal-plane resolution
     plan = truth["plan"]["camera"]
-    assert document["camera"]["focal_length_m"] == pytest.approx(plan["focal_length_m"], rel=1e-6)
+    assert document["camera"]["focal_length_m"] == pytest.approx(plan["focal_length_m"], rel=1e-3)  # the markers'
     np.testing.assert_allclose(document["camera"]["sensor_size_m"], plan["sensor_size_m"], rtol=1e-6)
+    # the focal length in pixels measured from the markers (Zhang's constraints), used
+    true_fx = plan["focal_length_m"] * plan["resolution"][0] / plan["sensor_size_m"][0]
+    measured = document["capture_init"]["intrinsics"]["markers_focal_px"]
+    assert abs(measured["value"] - true_fx) < 3.0 * measured["standard_error"] + 1e-9, (measured, true_fx)
+    assert abs(measured["value"] / true_fx - 1.0) < 1e-3
+    assert document["capture_init"]["intrinsics"]["fx_px"] == pytest.approx(measured["value"], rel=1e-12)
     # photon transfer: the gain within 2 % of the truth (the issue's bound)
     gain = document["sensor"]["gain_e_per_dn"]
     assert abs(gain / truth["sensor"]["gain_e_per_dn"] - 1.0) < 0.02, gain
@@ -77,6 +84,26 @@ def test_detected_markers_reproject_within_a_tenth_of_a_pixel(example, initialis
         error = np.linalg.norm(mapped - true_px, axis=1)
         assert error.max() < 0.1, (p, error.max())
         assert len(document["capture_init"]["markers"][p]["markers_used"]) >= 4
+
+
+def test_without_exif_intrinsics_the_markers_give_the_focal_length(example, tmp_path, monkeypatch):
+    import dataclasses
+
+    from shadowfit import capture_init
+
+    def without_focal(path):
+        mosaic, meta = read_raw_mosaic(path)
+        return mosaic, dataclasses.replace(meta, focal_length_m=None, focal_plane_resolution_px_per_m=None)
+
+    monkeypatch.setattr(capture_init, "read_raw_mosaic", without_focal)
+    document = init_capture(_photos(example), example / "SETUP.json", tmp_path / "capture")
+    plan = json.loads((example / "truth.json").read_text())["plan"]["camera"]
+    true_fx = plan["focal_length_m"] * plan["resolution"][0] / plan["sensor_size_m"][0]
+    camera = document["camera"]
+    fx = camera["focal_length_m"] * camera["resolution_px"][0] / camera["sensor_size_m"][0]
+    assert abs(fx / true_fx - 1.0) < 1e-3
+    assert document["capture_init"]["intrinsics"]["focal_length_source"] == "markers"
+    load_capture(tmp_path / "capture")
 
 
 def test_cli_capture_init_and_its_one_line_errors(example, tmp_path, capsys):
