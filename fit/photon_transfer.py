@@ -65,9 +65,11 @@ The standard errors are those of the line fit with the correlations that
 pairs sharing a frame carry: the fit is linear in the bins' variances, each
 the mean of its pixels' squared residuals, so the covariance is the sum over
 pixels of the outer products of each pixel's contributions (over every pair
-it takes part in). With disjoint pairs it is the weighted least-squares
+it takes part in), each its squared residual less its own variance from the
+line (a bin spanning a range of signal holds pixels of different variances,
+which is no noise). With disjoint pairs it is the weighted least-squares
 covariance (X^T W X)^-1; with all pairs of a 1-2-4-8 ms bracket that one is
-30 % too small.
+16 to 32 % too small for the gain.
 
 References:
     EMVA Standard 1288, Release 4.0 (2021), European Machine Vision

@@ -177,7 +177,7 @@ def test_prnu_biases_a_single_frame_estimate_but_not_the_pairs():
     naive, naive_clean = _single_frame_gain(*with_prnu[:2], with_prnu[3]), _single_frame_gain(*without[:2], without[3])
     result = estimate_gain(*with_prnu, site_gains=False)
     assert abs(naive_clean - GAIN) < 0.03 * GAIN  # without PRNU the naive estimate is fine ...
-    assert naive < 0.8 * GAIN  # ... with 1 % it is low by more than 20 % (measured: 0.99 e-/DN)
+    assert naive < 0.8 * GAIN  # ... with 1 % it is low by more than 20 % (measured: 0.66 e-/DN, naive 1.51 without)
     assert abs(result.gain_e_per_dn - GAIN) < Z * result.gain_stderr_e_per_dn  # the pairs cancel it
     assert abs(result.gain_e_per_dn - GAIN) < 0.02 * GAIN
 
