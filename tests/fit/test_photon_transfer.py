@@ -249,6 +249,24 @@ def test_pairs_options_and_float32():
     assert single.gain_e_per_dn == pytest.approx(double.gain_e_per_dn, rel=1e-9)
 
 
+def test_nan_values_and_pose_labels():
+    """Non-finite values leave their pixel out; poses are labels (any integers), and two poses' pairs
+    are fitted together."""
+    signal, t, pose, clipped = _frames(14)
+    reference = estimate_gain(signal, t, pose, clipped, site_gains=False)
+    holed = signal.copy()
+    holed[1, 10:20, 40:50] = np.nan
+    result = estimate_gain(holed, t, pose, clipped, site_gains=False)
+    assert result.pixels_used == reference.pixels_used - 100
+    assert abs(result.gain_e_per_dn - reference.gain_e_per_dn) < 0.3 * reference.gain_stderr_e_per_dn
+    other = _frames(15, (2.0, 2.0, 4.0))
+    both = estimate_gain(np.concatenate([signal, other[0]]), np.concatenate([t, other[1]]),
+                         np.array([7, 7, 7, 7, -2, -2, -2]), np.concatenate([clipped, other[3]]), site_gains=False)
+    assert both.pairs == ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 6))
+    assert abs(both.gain_e_per_dn - GAIN) < Z * both.gain_stderr_e_per_dn
+    assert both.gain_stderr_e_per_dn < reference.gain_stderr_e_per_dn
+
+
 def test_quantisation_variance_is_the_sensor_models():
     assert QUANTISATION_VARIANCE == SENSOR_QUANTISATION_VARIANCE
 
