@@ -86,7 +86,18 @@ def load_setup(path) -> Setup:
 
 
 def setup_from_dict(data) -> Setup:
-    """Check a parsed SETUP.json object."""
+    """Check a parsed SETUP.json object.
+
+    Raises:
+        SetupError: one line naming the field, its value and its unit.
+    """
+    try:
+        return _setup_from_dict(data)
+    except SceneError as error:  # the shared field readers' errors
+        raise SetupError(str(error)) from None
+
+
+def _setup_from_dict(data) -> Setup:
     from data_synth.markers import layout_from_dict  # the marker layout's checks (docs/markers.md)
 
     object_keys(data, "setup", required=("scene", "markers", "poses"),
@@ -110,7 +121,7 @@ def setup_from_dict(data) -> Setup:
         if name.startswith("light.") and name.split(".", 1)[1] not in SHAPE_FIELDS.get(shape, ()):
             raise SetupError(f"setup.unknown: {name} is not a field of a {shape} light "
                              f"({', '.join(SHAPE_FIELDS.get(shape, ()))})")
-    base = _checked_scene(scene, unknown, "setup.scene")
+    _checked_scene(scene, unknown, "setup.scene")
     try:
         layout_from_dict(data["markers"], "setup.markers")
     except ValueError as error:
@@ -151,7 +162,6 @@ def setup_from_dict(data) -> Setup:
     list_of(dark, "setup.dark_photos")
     for k, name in enumerate(dark):
         _photo_name(name, f"setup.dark_photos[{k}]", seen)
-    del base
     return Setup(description=str(data.get("description", "")), scene=_nulled(scene, unknown), unknown=unknown,
                  markers=copy.deepcopy(data["markers"]), camera=dict(camera), sensor=dict(sensor),
                  optics=dict(optics), poses=tuple(poses), dark_photos=tuple(dark), document=copy.deepcopy(data))
