@@ -40,6 +40,8 @@ from render.bayer import CFA_PATTERNS
 
 MARKERS_FOCAL_RTOL = 0.01  # [1]: the markers' focal length is used where its standard error is below this share
 NOMINAL_PITCH_M = 1e-6  # m: the pixel pitch written where no file or setup gives one (only f / pitch is used)
+PHOTON_TRANSFER_CROP_PX = 1024  # px: photon transfer uses at most the central 1024 x 1024 px (1 M pixels per frame;
+# bench/photon_transfer.py: 0.18 % gain scatter at 512 x 384 and 3.8 s; a whole 24 MP bracket would take minutes and GBs)
 EXPOSURE_RTOL = 1e-3  # [1]: a file's exposure and SETUP.json's must agree this well (1/3 s vs 0.333 s passes)
 SATURATION_MARGIN_DN = 2.0  # DN: as fit.capture_file
 FORMAT_VERSION = 1
@@ -264,7 +266,11 @@ def _noise(setup, frames, white, black):
         return float(setup.sensor["gain_e_per_dn"]), float(setup.sensor["read_noise_e"]), "setup"
     from fit.photon_transfer import PhotonTransferError, estimate_gain
 
-    raw = np.stack([f[2] for f in frames]).astype(np.float64)
+    ny, nx = frames[0][2].shape
+    crop_y, crop_x = (max(0, (n - PHOTON_TRANSFER_CROP_PX) // 4 * 2) for n in (ny, nx))  # even: whole CFA cells
+    window = (slice(crop_y, crop_y + min(ny, PHOTON_TRANSFER_CROP_PX)),
+              slice(crop_x, crop_x + min(nx, PHOTON_TRANSFER_CROP_PX)))
+    raw = np.stack([f[2][window] for f in frames]).astype(np.float64)
     try:
         estimate = estimate_gain(raw - black, np.array([f[3].exposure_time_s for f in frames]),
                                  np.array([f[0] for f in frames]), raw >= white - SATURATION_MARGIN_DN,
