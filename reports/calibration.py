@@ -25,7 +25,7 @@ from reports.html import render_page
 from reports.inputs import ReportInputError, ReportInputs
 from reports.sections import (bench_section, correlation_section, identifiability_section, images_sections,
                               laws_section, model_selection_section, parameter_rows, parameters_section,
-                              provenance_section, summary_line, summary_section)
+                              provenance_section, radiance_unit, summary_line, summary_section)
 
 __all__ = ["Report", "build_report", "check_output_directory", "write_report"]
 
@@ -90,7 +90,7 @@ def build_report(inputs: ReportInputs, provenance: dict | None = None) -> Report
     summary, summary_class, summary_numbers = summary_line(result, inputs.laws)
     made = {}
     sections = [summary_section(result)]
-    image_sections, image_figures, image_numbers = images_sections(inputs.images)
+    image_sections, image_figures, image_numbers = images_sections(inputs.images, radiance_unit(result))
     sections += image_sections
     made.update(image_figures)
     rows = parameter_rows(result, inputs.truth)

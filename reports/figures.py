@@ -71,7 +71,7 @@ def _masked(values: np.ndarray, used: np.ndarray) -> np.ma.MaskedArray:
 
 # --- images --------------------------------------------------------------------------------------
 
-def radiance_images_figure(measured_radiance, predicted_radiance, used) -> Figure:
+def radiance_images_figure(measured_radiance, predicted_radiance, used, label: str = RADIANCE_LABEL) -> Figure:
     """Measured and predicted receiver radiance side by side, on one colour scale.
 
     Args:
@@ -93,7 +93,7 @@ def radiance_images_figure(measured_radiance, predicted_radiance, used) -> Figur
         ax.set_title(title)
         ax.set_xlabel("image column [value]")
     axes[0].set_ylabel("image row [value]")
-    figure.colorbar(image, ax=axes, label=RADIANCE_LABEL, shrink=0.9)
+    figure.colorbar(image, ax=axes, label=label, shrink=0.9)
     return figure
 
 
@@ -140,7 +140,8 @@ def residual_histogram_figure(residuals, limit: float = HISTOGRAM_LIMIT, bins: i
     return figure
 
 
-def penumbra_profile_figure(s_m, measured_radiance, radiance_error, predicted_radiance, used, row: int) -> Figure:
+def penumbra_profile_figure(s_m, measured_radiance, radiance_error, predicted_radiance, used, row: int,
+                            label: str = RADIANCE_LABEL) -> Figure:
     """One image row across the penumbra: measured radiance with error bars and the fit, against s.
 
     Args:
@@ -161,7 +162,7 @@ def penumbra_profile_figure(s_m, measured_radiance, radiance_error, predicted_ra
     top.errorbar(s_m[used], measured[used], yerr=error[used], fmt="o", ms=2.5, lw=0.8, color="#4a6fa5",
                  ecolor="#9db3d4", label="measured (used values)")
     top.plot(s_m[curve][order], predicted[curve][order], color="#c0392b", lw=1.4, label="fit")
-    top.set_ylabel(RADIANCE_LABEL)
+    top.set_ylabel(label)
     top.set_title(f"image row {row}: the steepest predicted penumbra among used values")
     top.legend(fontsize=9)
     pull = (measured - predicted) / error

@@ -271,8 +271,15 @@ def summary_section(result: dict) -> Section:
                    tuple(blocks))
 
 
-def images_sections(images: DisplayImages | None):
-    """The images section and the penumbra-profile section, their figures and numbers."""
+def radiance_unit(result: dict) -> str:
+    """The unit of the receiver radiance the images show: W/(m^2 sr), or DN/s for a camera-units
+    fit (sensor.responsivity null: DN per unit radiance is then t b_c a, docs/result.md)."""
+    return "DN/s" if result.get("camera_units") else "W/(m² sr)"
+
+
+def images_sections(images: DisplayImages | None, unit: str = "W/(m² sr)"):
+    """The images section and the penumbra-profile section, their figures and numbers; ``unit``
+    the displayed radiance's (:func:`radiance_unit`)."""
     if images is None:
         sentence = ("RESULT.json names no images sidecar, so the measured and predicted images, the residual "
                     "map and histogram, and the penumbra profile are omitted.")
@@ -291,7 +298,8 @@ def images_sections(images: DisplayImages | None):
         frame_text += f" (pose {images.pose})"
     if is_finite(images.exposure_s):
         frame_text += f", exposure {images.exposure_s:.4g} s"
-    made = {"images": figures.radiance_images_figure(measured, predicted, used),
+    label = f"radiance L [{unit}]"
+    made = {"images": figures.radiance_images_figure(measured, predicted, used, label),
             "residual_map": figures.residual_map_figure(whitened, used),
             "residual_histogram": figures.residual_histogram_figure(images.whitened_residuals)}
     ny, nx = used.shape
@@ -299,7 +307,7 @@ def images_sections(images: DisplayImages | None):
         Paragraph(f"Display {frame_text}: {ny} × {nx} values, {int(used.sum())} used by the fit; radiance "
                   "L = DN / (DN per unit radiance)."),
         FigureBlock("images", f"Measured and predicted receiver radiance of {frame_text} side by side on one colour "
-                    "scale in W/(m² sr); values the fit did not use are grey.",
+                    f"scale in {unit}; values the fit did not use are grey.",
                     "Measured (left) and predicted (right) receiver radiance, same colour scale; grey: not used "
                     "(clipped, hot or masked)."),
         FigureBlock("residual_map", f"Map of the whitened residual (measured − predicted)/σ of {frame_text}, "
@@ -326,7 +334,7 @@ def images_sections(images: DisplayImages | None):
     else:
         s_m = np.asarray(images.receiver_st_m[row, :, 0], np.float64)
         made["penumbra_profile"] = figures.penumbra_profile_figure(s_m, measured[row], sigma[row], predicted[row],
-                                                                   used[row], row)
+                                                                   used[row], row, label)
         profile = {"row": row, "frame": images.frame, "used_values": int(used[row].sum())}
         profile_blocks = (FigureBlock("penumbra_profile", f"Measured radiance with error bars and the fitted curve "
                                       f"along image row {row} of {frame_text}, against receiver coordinate s in "

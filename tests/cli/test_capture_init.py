@@ -172,6 +172,13 @@ def test_the_example_fits_to_the_truth_in_camera_units(example, initialised, tmp
     rows = {r["name"]: r for r in parameter_rows(document, json.loads((example / "truth.json").read_text()))}
     for name in ("radiance", "radiance (R)", "radiance (G)", "radiance (B)", "intensity", "flux"):
         assert rows[name]["pull"] is not None and abs(rows[name]["pull"]) < 3.0, rows[name]
+    # and labels the images' radiance in camera units
+    from reports import build_report, load_inputs
+
+    report = build_report(load_inputs(tmp_path / "RESULT.json", truth_path=example / "truth.json"))
+    images = next(section for section in report.sections if section.id == "section-images")
+    captions = " ".join(f"{getattr(block, 'alt', '')} {getattr(block, 'caption', '')}" for block in images.blocks)
+    assert "scale in DN/s" in captions and "W/(m² sr)" not in captions
 
 
 def test_capture_example_cli_refuses_an_existing_directory(tmp_path, capsys):
