@@ -2,7 +2,7 @@
 
 The receiver carries square ArUco markers at known places (a marker layout,
 ``docs/markers.md``; the format and the corner convention are
-:mod:`data_synth.markers`'). This module finds them in a frame and turns
+:mod:`formats.marker_layout`'). This module finds them in a frame and turns
 them into what the fitter needs:
 
 * :func:`grey_image`: a raw Bayer mosaic made grey. The receiver and the
@@ -38,7 +38,7 @@ import numpy as np
 import scipy.optimize
 import scipy.spatial
 
-from data_synth.markers import MarkerLayout, corners_st, layout_from_dict
+from formats.marker_layout import MarkerLayout, corners_st, layout_from_dict
 from render.bayer import CFA_PATTERNS
 
 MIN_MARKERS = 4  # a homography from markers needs at least this many
@@ -114,7 +114,7 @@ class MarkerFit:
 
 
 def as_layout(layout) -> MarkerLayout:
-    """A :class:`data_synth.markers.MarkerLayout`, or a parsed ``markers`` JSON object checked into one."""
+    """A :class:`formats.marker_layout.MarkerLayout`, or a parsed ``markers`` JSON object checked into one."""
     return layout if isinstance(layout, MarkerLayout) else layout_from_dict(layout)
 
 
@@ -210,7 +210,7 @@ def detect_markers(mosaic_dn, black_level_dn, cfa_pattern: str, layout, white_le
         mosaic_dn: raw values [DN], (ny, nx) (a frame, or :func:`combine_frames`).
         black_level_dn, white_level_dn: [DN] (white: None if unknown).
         cfa_pattern: the Bayer pattern.
-        layout: a :class:`data_synth.markers.MarkerLayout` or its JSON object.
+        layout: a :class:`formats.marker_layout.MarkerLayout` or its JSON object.
         refinement: how the corners are made sub-pixel: "lines" (default, the
             most accurate: docs/markers.md), "cornersubpix" (``cv2.cornerSubPix``
             on the float grey image) or "opencv" (the detector's own
@@ -517,7 +517,7 @@ def marker_homography(detections, layout, frame_label: str) -> MarkerFit:
 
     Args:
         detections: from :func:`detect_markers`.
-        layout: the :class:`data_synth.markers.MarkerLayout` (or its JSON object).
+        layout: the :class:`formats.marker_layout.MarkerLayout` (or its JSON object).
         frame_label: names the frame in messages, e.g. "frames/frame_003.dng".
 
     Returns:

@@ -98,7 +98,7 @@ def setup_from_dict(data) -> Setup:
 
 
 def _setup_from_dict(data) -> Setup:
-    from data_synth.markers import layout_from_dict  # the marker layout's checks (docs/markers.md)
+    from formats.marker_layout import layout_from_dict  # the marker layout's checks (docs/markers.md)
 
     object_keys(data, "setup", required=("scene", "markers", "poses"),
                 optional=("format_version", "kind", "description", "unknown", "camera", "sensor", "optics",

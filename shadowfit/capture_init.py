@@ -281,7 +281,7 @@ def _noise(setup, frames, white, black):
 
 
 def _corners_st(layout):
-    from data_synth.markers import corners_st
+    from formats.marker_layout import corners_st
 
     return corners_st(layout)
 
