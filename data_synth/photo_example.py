@@ -124,7 +124,6 @@ def _setup_document(scene_data, plan_data, capture, names, dark_names) -> dict:
         "description": "Example: a 0.5 m panel light photographed at two distances with a printed marker sheet",
         "scene": scene, "unknown": capture["unknown"], "markers": plan_data["markers"],
         "optics": {"relative_illumination": capture["optics"]["relative_illumination"]},
-        # PRNU from a flat-field measurement or the datasheet (photon transfer of a bracket cancels it)
-        "sensor": {"prnu_rms": plan_data["sensor"]["prnu_rms"]},
+
         "poses": poses, "dark_photos": dark_names,
     }

@@ -15,6 +15,7 @@ CFA pattern, levels: :mod:`formats.raw_metadata`); the rest is measured from the
   from the markers' homographies (:mod:`fit.intrinsics`, Zhang's constraints) where they
   determine it to 1 %, else from the EXIF focal length and focal-plane resolution (or
   SETUP.json's camera section); both are recorded;
+* the PRNU from the frames' smooth regions (:mod:`fit.prnu`) where SETUP.json does not give it;
 * the responsivity stays null unless SETUP.json gives it: the fit then reports the emission in
   camera units (:mod:`fit.camera_units`).
 
@@ -126,11 +127,12 @@ def init_capture(photos, setup_path, output, force: bool = False, say=None) -> d
     gain, read_noise, noise_source = _noise(setup, frames, white, black)
     if noise_source != "setup":
         say(f"photon transfer: {noise_source.summary()}")
+    prnu, prnu_source = _prnu(setup, frames, white, black, gain, read_noise, say)
     sensor = {"cfa_pattern": first.cfa_pattern, "bit_depth": int(math.ceil(math.log2(white + 1))),
               "black_level_dn": black, "white_level_dn": white, "gain_e_per_dn": gain, "read_noise_e": read_noise,
               "iso": first.iso, "responsivity": setup.sensor.get("responsivity")}
-    if setup.sensor.get("prnu_rms"):
-        sensor["prnu_rms"] = float(setup.sensor["prnu_rms"])
+    if prnu > 0.0:
+        sensor["prnu_rms"] = prnu
     optics = {"f_number": first.f_number, "relative_illumination": setup.optics.get("relative_illumination", "cos4"),
               "flat_field": None}
     if psf > 0.0:
@@ -148,6 +150,7 @@ def init_capture(photos, setup_path, output, force: bool = False, say=None) -> d
             "noise": ({"source": "setup"} if noise_source == "setup"
                       else {"source": "photon_transfer", **noise_source.as_dict()}),
             "responsivity": "setup" if setup.sensor.get("responsivity") is not None else "null: camera units",
+            "prnu": prnu_source,
             "photos": {name: {"datetime_original": meta.datetime_original, "exposure_time": str(meta.exposure_time)}
                        for _, name, _, meta in frames},
         },
@@ -278,6 +281,25 @@ def _noise(setup, frames, white, black):
     except PhotonTransferError as error:
         raise InitError(f"photon transfer: {error}; or give sensor.gain_e_per_dn and read_noise_e in SETUP.json") from None
     return float(estimate.gain_e_per_dn), float(estimate.read_noise_e), estimate
+
+
+def _prnu(setup, frames, white, black, gain, read_noise, say) -> tuple[float, dict]:
+    """prnu_rms [1]: SETUP.json's, else measured from the frames' smooth regions (:mod:`fit.prnu`)."""
+    if "prnu_rms" in setup.sensor:
+        return float(setup.sensor["prnu_rms"]), {"source": "setup"}
+    from fit.prnu import PRNUError, estimate_prnu
+
+    raw = np.stack([f[2] for f in frames]).astype(np.float64)
+    try:
+        estimate = estimate_prnu(raw - black, np.array([f[3].exposure_time_s for f in frames]),
+                                 np.array([f[0] for f in frames]), raw >= white - SATURATION_MARGIN_DN, gain,
+                                 read_noise)
+    except PRNUError as error:
+        say(f"PRNU: {error}; taken as 0 (give sensor.prnu_rms in SETUP.json if you know it)")
+        return 0.0, {"source": "none", "reason": str(error)}
+    say(f"PRNU: {estimate.prnu_rms:.4g} +- {estimate.standard_error:.2g} from {estimate.pixels} pixels "
+        f"of smooth regions")
+    return estimate.prnu_rms, {"source": "frames", **estimate.as_dict()}
 
 
 def _corners_st(layout):

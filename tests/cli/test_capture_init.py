@@ -58,6 +58,11 @@ def test_capture_init_writes_a_capture_the_loader_accepts(example, initialised):
     gain = document["sensor"]["gain_e_per_dn"]
     assert abs(gain / truth["sensor"]["gain_e_per_dn"] - 1.0) < 0.02, gain
     assert document["capture_init"]["noise"]["source"] == "photon_transfer"
+    # the PRNU measured from the frames' smooth regions (SETUP.json gives none): measured 0.00515 +- 0.00018
+    true_prnu = truth["plan"]["sensor"]["prnu_rms"]
+    prnu = document["capture_init"]["prnu"]
+    assert prnu["source"] == "frames" and document["sensor"]["prnu_rms"] == prnu["prnu_rms"]
+    assert abs(prnu["prnu_rms"] - true_prnu) < 3.0 * prnu["standard_error"] and abs(prnu["prnu_rms"] / true_prnu - 1) < 0.1
     capture = load_capture(output)
     assert capture.camera_units is not None
     assert capture.excluded is not None and capture.excluded.any()
