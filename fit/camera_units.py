@@ -97,15 +97,7 @@ def channel_balance(signal, usable, pattern: str, gain: float) -> ChannelBalance
     usable = np.asarray(usable, bool)
     frames, ny, nx = signal.shape
     channel = cfa_channels(pattern, (ny, nx))
-    cells = signal.reshape(frames, ny // 2, 2, nx // 2, 2).sum(axis=(2, 4))  # (F, ny/2, nx/2)
-    padded = np.pad(cells, ((0, 0), (1, 1), (1, 1)), mode="edge")
-    around = np.stack([padded[:, 1 + dj:padded.shape[1] - 1 + dj, 1 + di:padded.shape[2] - 1 + di]
-                       for dj in (-1, 0, 1) for di in (-1, 0, 1)])
-    mean = around.mean(axis=0)
-    shot = np.sqrt(np.maximum(mean, 0.0) / gain)  # a cell's shot noise [DN]
-    smooth = ((np.max(np.abs(around - mean), axis=0) < SMOOTH_TOLERANCE * mean + NOISE_ALLOWANCE * shot)
-              & (mean * gain > 4 * MIN_SNR**2))
-    smooth = np.repeat(np.repeat(smooth, 2, axis=1), 2, axis=2)
+    smooth = smooth_regions(signal, float(gain), SMOOTH_TOLERANCE, min_cell_electrons=4 * MIN_SNR**2)
     inner = (slice(None), slice(2, ny - 2), slice(2, nx - 2))
 
     def shifted(array, dj, di):
@@ -143,6 +135,27 @@ def channel_balance(signal, usable, pattern: str, gain: float) -> ChannelBalance
             n = filled.size
             error[c] = math.sqrt((n - 1) / n * np.sum((leave_out - leave_out.mean()) ** 2))
     return ChannelBalance(ratio=ratio, standard_error=error, pixels=tuple(pixels))
+
+
+def smooth_regions(image, electrons_per_dn: float, tolerance: float, min_cell_electrons: float = 0.0) -> np.ndarray:
+    """(..., ny, nx) bool: pixels whose 2 x 2 Bayer cell lies in a smooth region of ``image`` [DN]:
+    the 3 x 3 cells around it (sums of 2 x 2 pixels, whole cells only) all within ``tolerance`` of
+    their mean plus NOISE_ALLOWANCE of a cell's shot noise (``electrons_per_dn`` e- per unit of
+    ``image``), and that mean above ``min_cell_electrons``. Rows and columns beyond the last whole
+    cell are False. Shared by the channel balance and :mod:`fit.prnu`."""
+    image = np.asarray(image, np.float64)
+    ny, nx = image.shape[-2:]
+    cy, cx = ny // 2, nx // 2
+    cells = image[..., :2 * cy, :2 * cx].reshape(image.shape[:-2] + (cy, 2, cx, 2)).sum(axis=(-3, -1))
+    padded = np.pad(cells, [(0, 0)] * (cells.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
+    around = np.stack([padded[..., 1 + dj:cy + 1 + dj, 1 + di:cx + 1 + di] for dj in (-1, 0, 1) for di in (-1, 0, 1)])
+    mean = around.mean(axis=0)
+    shot = np.sqrt(np.maximum(mean, 0.0) / electrons_per_dn)  # a cell's shot noise
+    smooth = ((np.max(np.abs(around - mean), axis=0) < tolerance * mean + NOISE_ALLOWANCE * shot)
+              & (mean * electrons_per_dn > min_cell_electrons))
+    smooth = np.repeat(np.repeat(smooth, 2, axis=-2), 2, axis=-1)
+    pad = [(0, 0)] * (smooth.ndim - 2) + [(0, ny - 2 * cy), (0, nx - 2 * cx)]
+    return np.pad(smooth, pad)
 
 
 def camera_radiance(green_value: float, green_error: float, balance: ChannelBalance) -> dict:

@@ -149,12 +149,7 @@ class Capture:
             fill = dict(fill or {})
             scenes = []
             for data in self.poses:
-                data = copy.deepcopy(data)
-                for name in self.unknown:
-                    section, field = name.split(".", 1)
-                    if data[section].get(field) is None:
-                        data[section][field] = fill.get(name, PLACEHOLDER.get(field))
-                scenes.append(scene_from_dict(data)[0])
+                scenes.append(scene_from_dict(_filled(data, self.unknown, fill))[0])
             cache[key] = tuple(scenes)
         return cache[key]
 
@@ -426,7 +421,8 @@ def _excluded(document, frame_pose, shape, homographies, camera) -> np.ndarray |
     markers = _marker_pixels(document, frame_pose, shape, homographies, camera)
     if homographies is None or not any(p["scene"].get("occluders") for p in document["poses"]):
         return markers
-    hidden = np.stack([hidden_by_occluders(homographies[p], camera, _filled(pose_doc["scene"]), shape)
+    unknown = document.get("unknown", ())
+    hidden = np.stack([hidden_by_occluders(homographies[p], camera, _filled(pose_doc["scene"], unknown), shape)
                        for p, pose_doc in enumerate(document["poses"])])[np.asarray(frame_pose)]
     return hidden if markers is None else markers | hidden
 
@@ -500,19 +496,19 @@ def _marker_pixels(document, frame_pose, shape, homographies, camera) -> np.ndar
         if homographies is not None:
             receiver_from_pixel = homographies[p]
         else:
-            receiver = scene_from_dict(_filled(pose_doc["scene"]))[0].receiver
+            receiver = scene_from_dict(_filled(pose_doc["scene"], document.get("unknown", ())))[0].receiver
             receiver_from_pixel = np.linalg.inv(np.asarray(receiver_homography(camera, receiver), np.float64))
         per_pose.append(markers.marker_mask(receiver_from_pixel, layout, shape, float(margin)))
     return np.stack([per_pose[p] for p in frame_pose])
 
 
-def _filled(scene_doc) -> dict:
-    """A pose scene with its unknown (null) fields set to placeholders (only its geometry is used)."""
+def _filled(scene_doc, unknown, fill: dict | None = None) -> dict:
+    """A copy of a pose scene with its unknown (null) fields set from ``fill`` or else ``PLACEHOLDER``."""
     data = copy.deepcopy(scene_doc)
-    for section in ("light", "receiver"):
-        for field, value in list(data.get(section, {}).items()):
-            if value is None:
-                data[section][field] = PLACEHOLDER.get(field, 1.0)
+    for name in unknown:
+        section, field = name.split(".", 1)
+        if data[section].get(field) is None:
+            data[section][field] = (fill or {}).get(name, PLACEHOLDER.get(field))
     return data
 
 

@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from fit.camera_units import NOISE_ALLOWANCE, TILES
+from fit.camera_units import TILES, smooth_regions
 from render.sensor import QUANTISATION_VARIANCE
 
 MAD_TO_SIGMA = 1.4826  # [1]: the normal distribution's sigma over its median absolute deviation
@@ -140,16 +140,8 @@ def estimate_prnu(signal_dn, exposure_s, pose, clipped, gain_e_per_dn: float, re
                         - np.mean([_shifted(rate, *o, margin) for o in diagonal], axis=0))
         neighbours_ok = np.all([_shifted(ok, *o, margin) for o in near + diagonal], axis=0)
         centre, centre_ok = _shifted(rate, 0, 0, margin), _shifted(ok, 0, 0, margin)
-        cells = rate[:ny // 2 * 2, :nx // 2 * 2].reshape(ny // 2, 2, nx // 2, 2).sum(axis=(1, 3))
-        padded = np.pad(cells, 1, mode="edge")
-        around = np.stack([padded[1 + dj:padded.shape[0] - 1 + dj, 1 + di:padded.shape[1] - 1 + di]
-                           for dj in (-1, 0, 1) for di in (-1, 0, 1)])
-        mean = around.mean(axis=0)
         exposure_mean = float(np.mean(exposure[members]))
-        shot = np.sqrt(np.maximum(mean, 0.0) / (gain_e_per_dn * exposure_mean * len(members)))
-        smooth = np.max(np.abs(around - mean), axis=0) < SMOOTH_TOLERANCE * mean + NOISE_ALLOWANCE * shot
-        smooth = np.repeat(np.repeat(smooth, 2, axis=0), 2, axis=1)
-        smooth = np.pad(smooth, ((0, ny - smooth.shape[0]), (0, nx - smooth.shape[1])))
+        smooth = smooth_regions(rate, gain_e_per_dn * exposure_mean * len(members), SMOOTH_TOLERANCE)
         bright = centre * exposure_mean * gain_e_per_dn > MIN_SIGNAL_E
         select = centre_ok & neighbours_ok & _shifted(smooth, 0, 0, margin) & bright & (interpolated > 0)
         if not select.any():

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from formats.marker_layout import corners_st
 from formats.raw_metadata import RawFileError, read_raw_mosaic
 from formats.setup_file import SERIES_UNITS, load_setup
 from render.bayer import CFA_PATTERNS
@@ -112,7 +113,7 @@ def init_capture(photos, setup_path, output, force: bool = False, say=None) -> d
         fit, detections = pose_markers([f[2] for f in members], [f[3].exposure_time_s for f in members], black,
                                        white, first.cfa_pattern, layout, label, psf_sigma_px=psf)
         by_id = {d.id: d for d in detections}
-        st_of = dict(zip(layout.ids, _corners_st(layout)))
+        st_of = dict(zip(layout.ids, corners_st(layout)))
         fiducials = [{"receiver_st_m": [float(v) for v in st_of[i][c]],
                       "pixel_xy": [float(v) for v in by_id[i].corners_px[c]], "marker": int(i), "corner": c}
                      for i in fit.ids for c in range(4)]
@@ -300,12 +301,6 @@ def _prnu(setup, frames, white, black, gain, read_noise, say) -> tuple[float, di
     say(f"PRNU: {estimate.prnu_rms:.4g} +- {estimate.standard_error:.2g} from {estimate.pixels} pixels "
         f"of smooth regions")
     return estimate.prnu_rms, {"source": "frames", **estimate.as_dict()}
-
-
-def _corners_st(layout):
-    from formats.marker_layout import corners_st
-
-    return corners_st(layout)
 
 
 def _write(output: Path, document: dict, files, force: bool) -> None:
