@@ -7,6 +7,12 @@ each pose once, draws every frame of it through the sensor model with its
 own key, and writes the directory atomically: everything goes to a
 temporary sibling directory that is renamed into place only when complete.
 
+With ``plan.camera.distortion`` every map from sensor pixels to rays goes
+through :func:`render.distortion.undistort` (the renderings, the view checks,
+the relative illumination) and every projection into the image through
+:func:`render.distortion.distort` (fiducials, marker corners); without it
+nothing of this runs and the files are what they always were.
+
 The same scene, plan and seed give byte-identical files. The directory
 layout and both JSON formats are documented in ``docs/capture.md``.
 """
@@ -35,6 +41,7 @@ from data_synth.tiff import write_linear_tiff
 from render import raytrace
 from render.bayer import cfa_channels
 from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiver, project
+from render.distortion import LensDistortion, distort, lens_distortion, undistort
 from render.measurement import pixel_radiance, radial_flat_field, relative_illumination
 from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, receiver_points, rect_vertices
 from render.sensor import Sensor, mean_electrons, simulate_raw
@@ -93,6 +100,11 @@ class Setup:
             pixel positions (M, 4, 2) [px] in the layout's order; else ().
         marker_corners_visible: per pose, (M, 4) bool: the corner's line of
             sight is clear of the occluders; else ().
+        distortion: the lens distortion of the plan's camera, or None (an
+            ideal pinhole: every pixel-to-ray map skips it).
+
+    Pixel positions (fiducials, marker corners) are sensor positions: the
+    distortion applied to the ideal projection.
     """
 
     scene: Scene
@@ -106,12 +118,34 @@ class Setup:
     dark_frames: tuple[FramePlan, ...] = ()
     marker_pixels: tuple[np.ndarray, ...] = ()
     marker_corners_visible: tuple[np.ndarray, ...] = ()
+    distortion: LensDistortion | None = None
 
 
 def build_camera(plan: CapturePlan, dtype=jnp.float64) -> PinholeCamera:
     """The plan's camera as a :class:`render.camera.PinholeCamera`."""
     c = plan.camera
     return look_at(c.position, c.look_at, c.up, c.focal_length_m, c.sensor_size_m, c.resolution, dtype=dtype)
+
+
+def build_distortion(plan: CapturePlan, camera: PinholeCamera) -> LensDistortion | None:
+    """The plan's lens distortion on ``camera``'s intrinsics, or None where the plan has none."""
+    if not plan.camera.has_distortion:
+        return None
+    return lens_distortion(camera, *plan.camera.distortion)
+
+
+def ideal_pixels(distortion: LensDistortion | None, x, y):
+    """Ideal (pinhole) pixel coordinates [px] of sensor pixel coordinates (x, y) [px]: the rays the
+    sensor's pixels see; (x, y) themselves without distortion."""
+    return (x, y) if distortion is None else undistort(distortion, x, y)
+
+
+def sensor_pixels(distortion: LensDistortion | None, pixels):
+    """Sensor pixel positions (..., 2) [px] of ideal projections ``pixels`` (..., 2) [px]."""
+    if distortion is None:
+        return pixels
+    x, y = distort(distortion, pixels[..., 0], pixels[..., 1])
+    return jnp.stack([x, y], axis=-1)
 
 
 def build_sensor(plan: CapturePlan, dtype=jnp.float64) -> Sensor:
@@ -146,14 +180,17 @@ def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
             camera behind the receiver or not filled by it, fiducials outside
             the frame or hidden by an occluder, the light in the camera's view, unknown fields that
             the light does not have, or markers that overlap a patch, are not darker than the
-            receiver or leave the frame. Nothing is written.
+            receiver or leave the frame, or a flat-field falloff that the distortion drives to <= 0
+            at the frame's corners. Nothing is written.
     """
     camera = build_camera(plan, dtype)
+    distortion = build_distortion(plan, camera)
     try:
         poses = tuple(capture_poses(scene, plan.series))
     except ValueError as error:
         raise PlanError(f"plan.series.light_tilt: {error}") from None
-    fiducial_pixels = tuple(_check_view(pose, camera, plan, index) for index, pose in enumerate(poses))
+    _check_flat_field(plan, camera, distortion)
+    fiducial_pixels = tuple(_check_view(pose, camera, plan, index, distortion) for index, pose in enumerate(poses))
     marker_pixels, marker_visible = (), ()
     if plan.markers is not None:
         receiver = scene.receiver
@@ -162,7 +199,7 @@ def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
                                              float(receiver.albedo), "plan.markers")
         except ValueError as error:
             raise PlanError(str(error)) from None
-        views = [_marker_view(pose, camera, plan) for pose in poses]
+        views = [_marker_view(pose, camera, plan, distortion) for pose in poses]
         marker_pixels = tuple(v[0] for v in views)
         marker_visible = tuple(v[1] for v in views)
     frames = []
@@ -175,7 +212,24 @@ def prepare(scene: Scene, plan: CapturePlan, dtype=jnp.float64) -> Setup:
                  for k, t in enumerate(plan.dark_frames_s))
     return Setup(scene=scene, plan=plan, camera=camera, sensor=build_sensor(plan, dtype), poses=poses,
                  frames=tuple(frames), unknown=unknown_fields(scene, plan), fiducial_pixels=fiducial_pixels,
-                 dark_frames=dark, marker_pixels=marker_pixels, marker_corners_visible=marker_visible)
+                 dark_frames=dark, marker_pixels=marker_pixels, marker_corners_visible=marker_visible,
+                 distortion=distortion)
+
+
+def _check_flat_field(plan: CapturePlan, camera: PinholeCamera, distortion: LensDistortion | None) -> None:
+    """PlanError where the vignetting map, evaluated at the ideal rays (beyond the ideal frame's corners
+    under barrel distortion), is not positive at the frame's corner pixels."""
+    falloff = plan.sensor.flat_field_falloff
+    if distortion is None or falloff == 0.0:
+        return
+    nx, ny = camera.resolution
+    x, y = ideal_pixels(distortion, jnp.asarray([0.0, nx - 1.0, 0.0, nx - 1.0], camera.position.dtype),
+                        jnp.asarray([0.0, 0.0, ny - 1.0, ny - 1.0], camera.position.dtype))
+    lowest = float(jnp.min(radial_flat_field(camera, x, y, falloff)))
+    if not lowest > 0.0:
+        raise PlanError(f"plan.sensor.flat_field_falloff {falloff:g} with plan.camera.distortion leaves a vignetting "
+                        f"map of {lowest:.4g} at the frame's corners (the ideal rays reach beyond the pinhole "
+                        f"frame's corners); it must stay > 0")
 
 
 def _series_of(plan: CapturePlan, kind: str):
@@ -188,9 +242,10 @@ def _pose_name(pose: Pose) -> str:
     return f"{pose.kind} {pose.value:g} {SERIES_UNITS[pose.kind]}"
 
 
-def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int) -> np.ndarray:
-    """Raise PlanError unless the camera sees the receiver of ``pose`` across the whole frame; return
-    the fiducials' pixel positions (F, 2)."""
+def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int,
+                distortion: LensDistortion | None = None) -> np.ndarray:
+    """Raise PlanError unless the camera sees the receiver of ``pose`` across the whole frame (the rays
+    of the pixel centres, through the distortion); return the fiducials' sensor pixel positions (F, 2)."""
     receiver = pose.scene.receiver
     where = "" if pose.kind == "base" else f" at {_pose_name(pose)}"
     light_height = float((light_center(pose.scene) - np.asarray(receiver.origin)) @ np.asarray(receiver.normal))
@@ -202,7 +257,7 @@ def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int
     if not height > 0.0:
         raise PlanError(f"plan.camera.position {_show(camera.position)} m is on the unlit side of the receiver "
                         f"plane{where} ({height:.4g} m along its normal): the camera does not see the receiver")
-    hits, light_blocked = (np.asarray(a) for a in _view_masks(pose.scene, camera))
+    hits, light_blocked = (np.asarray(a) for a in _view_masks(pose.scene, camera, distortion))
     if not hits.any():
         raise PlanError(f"plan.camera does not see the receiver{where}: no pixel ray from "
                         f"{_show(camera.position)} m towards {_show(plan.camera.look_at)} m meets its plane")
@@ -214,7 +269,7 @@ def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int
                         f"move the camera so that the light is out of its view")
     st = jnp.asarray(plan.fiducials_st_m, camera.position.dtype)
     pixels, depth = project(camera, receiver_points(receiver, st[:, 0], st[:, 1]))
-    pixels, depth = np.asarray(pixels, np.float64), np.asarray(depth)
+    pixels, depth = np.asarray(sensor_pixels(distortion, pixels), np.float64), np.asarray(depth)
     world = receiver_points(receiver, st[:, 0], st[:, 1])
     in_view = np.asarray(raytrace.visible(pose.scene.occluders, jnp.broadcast_to(camera.position, world.shape), world))
     nx, ny = camera.resolution
@@ -228,8 +283,9 @@ def _check_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan, index: int
     return pixels
 
 
-def _marker_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan) -> tuple[np.ndarray, np.ndarray]:
-    """The markers' corner pixels (M, 4, 2) [px] in ``pose`` and whether each is seen (M, 4); PlanError
+def _marker_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan,
+                 distortion: LensDistortion | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The markers' corner sensor pixels (M, 4, 2) [px] in ``pose`` and whether each is seen (M, 4); PlanError
     unless every marker with its one-cell quiet zone projects into the frame (the receiver plane is
     unbounded: "on the receiver" is "on the part of it the camera sees", and the detector needs the
     quiet zone)."""
@@ -240,7 +296,9 @@ def _marker_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan) -> tuple[
     squares = np.concatenate([markers_module.corners_st(layout), markers_module.quiet_zone_st(layout)])
     st = jnp.asarray(squares.reshape(-1, 2), camera.position.dtype)
     world = receiver_points(receiver, st[:, 0], st[:, 1])
-    pixels, depth = (np.asarray(a, np.float64).reshape(2 * count, 4, -1) for a in project(camera, world))
+    ideal, depth = project(camera, world)
+    pixels, depth = (np.asarray(a, np.float64).reshape(2 * count, 4, -1)
+                     for a in (sensor_pixels(distortion, ideal), depth))
     nx, ny = camera.resolution
     for m, placement in enumerate(layout.placements):
         for corner in range(4):
@@ -256,10 +314,10 @@ def _marker_view(pose: Pose, camera: PinholeCamera, plan: CapturePlan) -> tuple[
 
 
 @jax.jit
-def _view_masks(scene: Scene, camera: PinholeCamera):
-    """(hits, light_blocked), shape (ny, nx): pixel rays that meet the receiver plane in front of the
-    camera, and lines of sight to the receiver that cross the light."""
-    x, y = pixel_centers(camera)
+def _view_masks(scene: Scene, camera: PinholeCamera, distortion: LensDistortion | None = None):
+    """(hits, light_blocked), shape (ny, nx): pixel rays (through the distortion) that meet the receiver
+    plane in front of the camera, and lines of sight to the receiver that cross the light."""
+    x, y = ideal_pixels(distortion, *pixel_centers(camera))
     _, points, hits = pixel_to_receiver(camera, scene.receiver, x, y)
     points = jnp.where(hits[..., None], points, scene.receiver.origin)
     return hits, hits & ~_light_view_clear(scene, camera, points)
@@ -303,9 +361,11 @@ def _show(values) -> str:
 
 
 @jax.jit
-def _electron_rate(scene: Scene, camera: PinholeCamera, sensor: Sensor, channel, illumination):
-    """Mean photo-electrons per second of exposure, every pixel [e-/s], shape (ny, nx)."""
-    x, y = pixel_centers(camera)
+def _electron_rate(scene: Scene, camera: PinholeCamera, sensor: Sensor, channel, illumination,
+                   distortion: LensDistortion | None = None):
+    """Mean photo-electrons per second of exposure, every pixel [e-/s], shape (ny, nx) (the ray of each
+    pixel centre through the distortion)."""
+    x, y = ideal_pixels(distortion, *pixel_centers(camera))
     radiance_seen, _ = pixel_radiance(scene, camera, x, y)
     return mean_electrons(sensor, radiance_seen, 1.0, channel, illumination)
 
@@ -316,9 +376,12 @@ def _draw(key, sensor: Sensor, electrons):
 
 
 def illumination_map(setup: Setup) -> tuple[np.ndarray, np.ndarray | None]:
-    """(relative illumination a, flat-field map F or None) of every pixel, shape (ny, nx)."""
+    """(relative illumination a, flat-field map F or None) of every pixel, shape (ny, nx).
+
+    Both belong to the pixel's ideal ray: with distortion they are evaluated at the undistorted
+    coordinates of the pixel centres."""
     camera = setup.camera
-    x, y = pixel_centers(camera)
+    x, y = ideal_pixels(setup.distortion, *pixel_centers(camera))
     falloff = setup.plan.sensor.flat_field_falloff
     flat = np.asarray(radial_flat_field(camera, x, y, falloff)) if falloff > 0.0 else None
     cos4 = setup.plan.sensor.relative_illumination == "cos4"
@@ -382,13 +445,15 @@ def pose_electron_rate(setup: Setup, pose: int, seed: int, channel, illumination
     plan = setup.plan
     scene = setup.poses[pose].scene
     if plan.rendering.path == "center" and plan.sensor.psf_sigma_px == 0.0 and plan.markers is None:
-        rate = _electron_rate(scene, setup.camera, setup.sensor, channel, jnp.asarray(illumination))
+        rate = _electron_rate(scene, setup.camera, setup.sensor, channel, jnp.asarray(illumination),
+                              setup.distortion)
         if plan.receiver_cosine_exponent != 1.0:
-            rate = rate * non_lambertian_factor(scene, setup.camera, plan.receiver_cosine_exponent)
+            rate = rate * non_lambertian_factor(scene, setup.camera, plan.receiver_cosine_exponent, setup.distortion)
         return np.asarray(rate), None
     markers = None if plan.markers is None else markers_module.marker_raster(plan.markers, setup.camera.position.dtype)
     image = realistic.render_pose(scene, setup.camera, plan.rendering, plan.sensor.psf_sigma_px,
-                                  plan.receiver_cosine_exponent, seed, pose, light_center(scene), markers)
+                                  plan.receiver_cosine_exponent, seed, pose, light_center(scene), markers,
+                                  setup.distortion)
     rate = mean_electrons(setup.sensor, jnp.asarray(image.radiance), 1.0, channel, jnp.asarray(illumination))
     return np.asarray(rate), (None if plan.rendering.path == "center" else image.edge_pixels)
 
@@ -452,11 +517,13 @@ def _raw_frame(setup: Setup, seed: int, frame: FramePlan, electrons) -> np.ndarr
     return raw.reshape(ny, nx).astype(np.uint16)
 
 
-def non_lambertian_factor(scene: Scene, camera: PinholeCamera, exponent: float) -> np.ndarray:
+def non_lambertian_factor(scene: Scene, camera: PinholeCamera, exponent: float,
+                          distortion: LensDistortion | None = None) -> np.ndarray:
     """cos(theta_c)^(exponent - 1) of every pixel's receiver point, theta_c the angle of incidence
     from the light's centre: the plan's deliberately non-Lambertian receiver (1 where the pixel
-    misses the receiver or the light is below its horizon), shape (ny, nx)."""
-    x, y = pixel_centers(camera)
+    misses the receiver or the light is below its horizon), shape (ny, nx). ``distortion``: the
+    pixel centres' rays go through it."""
+    x, y = ideal_pixels(distortion, *pixel_centers(camera))
     _, points, hits = pixel_to_receiver(camera, scene.receiver, x, y)
     points = np.asarray(points, np.float64)
     to_light = light_center(scene) - points
@@ -595,6 +662,7 @@ def capture_document(setup: Setup, has_flat_field: bool) -> dict:
             "position_m": camera.position.tolist(), "look_at_m": camera.look_at.tolist(), "up": camera.up.tolist(),
             "focal_length_m": camera.focal_length_m, "sensor_size_m": list(camera.sensor_size_m),
             "resolution_px": list(camera.resolution),
+            **({"distortion": camera.distortion_dict} if camera.has_distortion else {}),
         },
         "sensor": sensor,
         "optics": optics,
@@ -651,12 +719,19 @@ def truth_document(setup: Setup, seed: int, plan_data: dict | None, edge_pixels:
                 {"id": placement.id, "corners_px": setup.marker_pixels[k][m].tolist(),
                  "corners_visible": [bool(v) for v in setup.marker_corners_visible[k][m]]}
                 for m, placement in enumerate(setup.plan.markers.placements)]
+    camera = {}
+    if setup.distortion is not None:  # only then: plans without distortion write what they always wrote
+        d = setup.distortion
+        camera = {"camera": {"distortion": setup.plan.camera.distortion_dict,
+                             "focal_px": [float(v) for v in np.asarray(d.focal_px)],
+                             "principal_point_px": [float(v) for v in np.asarray(d.principal_point_px)]}}
     return {
         "format_version": FORMAT_VERSION,
         "kind": "shadowfit.truth",
         "seed": seed,
         "scene": scene_to_dict(setup.scene),
         "poses": poses,
+        **camera,
         "sensor": {**dataclasses.asdict(s), "responsivity": [float(k) for k in np.asarray(setup.sensor.responsivity)],
                    "pixel_area_m2": setup.plan.camera.pixel_area_m2},
         "hot_pixels": {"rows": (hot_index // nx).tolist(), "cols": (hot_index % nx).tolist(),

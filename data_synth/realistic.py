@@ -16,7 +16,8 @@ fitter may carry:
   lattice of spacing 1/S px; a pixel is an edge pixel when any lattice cell
   overlapping its square has corners with different labels. A straight edge
   (a patch border, an occluder's projected silhouette: pinhole projection
-  keeps lines straight) that crosses a pixel's square crosses one of those
+  keeps lines straight; a lens distortion bends them by far less than a
+  cell, 1/S px, over a cell) that crosses a pixel's square crosses one of those
   cells' interiors and so separates its corners: no straight edge through a
   pixel is missed. (A silhouette corner, or a patch, smaller than a cell can
   be.) Edge pixels are re-rendered with E x E stratified-jittered samples
@@ -32,6 +33,10 @@ fitter may carry:
   receiver's albedo and has its own label (-3), so the marker edges are edge
   pixels and get the E x E average like a patch border (the cells may be
   turned by any angle, which the receiver's axis-aligned patches cannot).
+* **Lens distortion** (``distortion``, :mod:`render.distortion`): every
+  sample (x, y) is a sensor position; its line of sight is the ideal
+  camera's ray through ``undistort(x, y)``, so the footprint average is
+  taken over the sensor's pixel square (uniform in sensor coordinates).
 * **Monte Carlo** (``path="monte_carlo"``): the same footprint sampling, with
   the irradiance of every footprint point from
   :func:`render.montecarlo.irradiance_mc` instead of the exact
@@ -55,6 +60,7 @@ import scipy.ndimage
 from data_synth.markers import MarkerRaster, black_at
 from data_synth.plan import RenderingPlan
 from render.camera import PinholeCamera, pixel_to_receiver
+from render.distortion import LensDistortion, undistort
 from render.irradiance import radiance_from_irradiance
 from render.measurement import pixel_radiance
 from render.montecarlo import irradiance_mc
@@ -127,8 +133,9 @@ def label_receiver(scene: Scene):
 
 @functools.partial(jax.jit, static_argnames=("exponent", "mc_method", "mc_samples"))
 def sample_radiance(scene: Scene, camera: PinholeCamera, x, y, light_center, key, exponent: float = 1.0,
-                    mc_method: str | None = None, mc_samples: int = 0, markers: MarkerRaster | None = None):
-    """Radiance [W/(m^2 sr)] and label of the lines of sight through pixel coordinates (x, y) [px].
+                    mc_method: str | None = None, mc_samples: int = 0, markers: MarkerRaster | None = None,
+                    distortion: LensDistortion | None = None):
+    """Radiance [W/(m^2 sr)] and label of the lines of sight through (sensor) pixel coordinates (x, y) [px].
 
     Args:
         scene, camera: the pose.
@@ -144,6 +151,9 @@ def sample_radiance(scene: Scene, camera: PinholeCamera, x, y, light_center, key
         markers: printed markers (:func:`data_synth.markers.marker_raster`),
             or None: their black cells have the albedo ``black_albedo``
             instead of the receiver's.
+        distortion: the lens distortion, or None: (x, y) are sensor
+            positions and the ray is the ideal camera's through
+            ``undistort(x, y)``.
 
     Returns:
         (L, label): L as :func:`render.measurement.pixel_radiance` gives it
@@ -151,6 +161,8 @@ def sample_radiance(scene: Scene, camera: PinholeCamera, x, y, light_center, key
         seen, -1 on the bare receiver, k on patch k, -3 on a marker's black.
     """
     receiver = scene.receiver
+    if distortion is not None:
+        x, y = undistort(distortion, x, y)
     st, points, hits = pixel_to_receiver(camera, receiver, x, y)
     points = jnp.where(hits[..., None], points, receiver.origin)
     if mc_method is None:
@@ -223,7 +235,7 @@ def curved_mask(values: np.ndarray, samples: int, tolerance: float) -> np.ndarra
 
 def render_pose(scene: Scene, camera: PinholeCamera, rendering: RenderingPlan, psf_sigma_px: float = 0.0,
                 exponent: float = 1.0, seed: int = 0, pose: int = 0, light_center=None,
-                markers: MarkerRaster | None = None) -> PoseRadiance:
+                markers: MarkerRaster | None = None, distortion: LensDistortion | None = None) -> PoseRadiance:
     """A pose's radiance image through the plan's rendering path and PSF.
 
     Args:
@@ -236,6 +248,7 @@ def render_pose(scene: Scene, camera: PinholeCamera, rendering: RenderingPlan, p
         seed, pose: select the jitter and Monte Carlo streams.
         light_center: the light's centre [m] (needed when exponent != 1).
         markers: printed markers on the receiver, or None (see :func:`sample_radiance`).
+        distortion: the lens distortion, or None (see :func:`sample_radiance`).
 
     Returns:
         :class:`PoseRadiance`.
@@ -255,7 +268,7 @@ def render_pose(scene: Scene, camera: PinholeCamera, rendering: RenderingPlan, p
         key = jax.random.fold_in(base_key, next(calls))
         value, label = sample_radiance(scene, camera, jnp.asarray(x, dtype), jnp.asarray(y, dtype), light_center,
                                        key, exponent=float(exponent), mc_method=mc[0], mc_samples=mc[1],
-                                       markers=markers)
+                                       markers=markers, distortion=distortion)
         return np.asarray(value, np.float64), np.asarray(label)
 
     columns = np.arange(-pad, nx + pad, dtype=np.float64)
