@@ -85,8 +85,10 @@ def square_overlap(polygon_xy, center_xy, half_width) -> tuple[Array, Array]:
     Args:
         polygon_xy: vertices of a convex polygon, shape (M, 2), M >= 3, in
             order around the boundary (either orientation), in any length
-            unit (pixels [px] in :mod:`render.measurement`). Repeated
-            vertices and zero-area polygons are allowed (zero area).
+            unit (pixels [px] in :mod:`render.measurement`); or one polygon
+            per square, shape (..., M, 2), broadcastable against the
+            squares. Repeated vertices and zero-area polygons are allowed
+            (zero area).
         center_xy: square centres, shape (..., 2), same unit.
         half_width: half the side of the squares, scalar or shape (...);
             must be >= 0 (not checked).
@@ -111,12 +113,12 @@ def square_overlap(polygon_xy, center_xy, half_width) -> tuple[Array, Array]:
     polygon_xy = polygon_xy.astype(dtype)
     center_xy = center_xy.astype(dtype)
     half_width = jnp.asarray(half_width, dtype)
-    batch = jnp.broadcast_shapes(center_xy.shape[:-1], half_width.shape)
+    batch = jnp.broadcast_shapes(center_xy.shape[:-1], half_width.shape, polygon_xy.shape[:-2])
     center_xy = jnp.broadcast_to(center_xy, batch + (2,))
     half_width = jnp.broadcast_to(half_width, batch)
 
-    count = polygon_xy.shape[0]
-    rel = polygon_xy - center_xy[..., None, :]  # (..., M, 2)
+    count = polygon_xy.shape[-2]
+    rel = jnp.broadcast_to(polygon_xy - center_xy[..., None, :], batch + (count, 2))  # (..., M, 2)
     spare = jnp.zeros(batch + (len(_SQUARE_SIDES), 2), dtype)
     starts = jnp.concatenate([rel, spare], axis=-2)
     ends = jnp.concatenate([jnp.roll(rel, -1, axis=-2), spare], axis=-2)

@@ -139,10 +139,43 @@ def _footprint_centres(caller: str, scene: Scene, camera, x, y, receiver_from_pi
     return dtype, x, y
 
 
+def _shape_matrices(footprint_shape, dtype, shape):
+    """(A (N, 2, 2), A^-1 (N, 2, 2)) of broadcast footprint shapes, or (None, None)."""
+    if footprint_shape is None:
+        return None, None
+    a = jnp.broadcast_to(jnp.asarray(footprint_shape, dtype), shape + (2, 2)).reshape(-1, 2, 2)
+    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+    inverse = jnp.stack([jnp.stack([a[:, 1, 1], -a[:, 0, 1]], axis=-1),
+                         jnp.stack([-a[:, 1, 0], a[:, 0, 0]], axis=-1)], axis=-2) / det[:, None, None]
+    return a, inverse
+
+
+def _footprint_points(center, a, offset_x, offset_y):
+    """Image points (x, y) [px] of a footprint's square-frame offsets (N, ...) about its centre
+    (N, 2): the centre plus the offsets, mapped by the footprint's shape A (N, 2, 2) if any."""
+    extra = (None,) * (jnp.ndim(offset_x) - 1)
+    x, y = center[(slice(None), 0) + extra], center[(slice(None), 1) + extra]
+    if a is None:
+        return x + offset_x, y + offset_y
+    a = a[(slice(None),) + extra]
+    return (x + a[..., 0, 0] * offset_x + a[..., 0, 1] * offset_y,
+            y + a[..., 1, 0] * offset_x + a[..., 1, 1] * offset_y)
+
+
+def _to_square_frame(vertices_px, center, inverse):
+    """Image vertices (V, 2) or (N, V, 2) [px] in each footprint's square frame, (N, V, 2): the
+    centre plus A^-1 (v - centre); the vertices themselves without a footprint shape."""
+    if inverse is None:
+        return vertices_px
+    rel = vertices_px - center[:, None, :]
+    return center[:, None, :] + jnp.einsum("nij,nvj->nvi", inverse, rel)
+
+
 def _coverage_tolerance(vertices_px, center, half_width, square_area):
-    """Rounding tolerance [px^2], (N,), of a clipped area for vertices (V, 2) against squares (N,)."""
+    """Rounding tolerance [px^2], (N,), of a clipped area for vertices (V, 2) or (N, V, 2) against
+    squares (N,)."""
     eps = float(np.finfo(square_area.dtype).eps)
-    extent = jnp.max(jnp.abs(vertices_px[None, :, :] - center[:, None, :]), axis=(-2, -1))
+    extent = jnp.max(jnp.abs(vertices_px - center[:, None, :]), axis=(-2, -1))
     extent = jax.lax.stop_gradient(jnp.where(jnp.isfinite(extent), extent, 0.0))
     return COVERAGE_ULPS * eps * (1.0 + extent / half_width) * square_area
 
@@ -179,12 +212,13 @@ def _patch_corners_px(receiver: Receiver, camera, h, w_center, count: int):
     return jnp.where(finite[:, None, None], corners_px, 0.0), exact
 
 
-def _silhouette_coverage(occluder, camera, receiver: Receiver, center, half):
+def _silhouette_coverage(occluder, camera, receiver: Receiver, center, half, inverse=None):
     """(area (N,), moment (N, 2), exact, beyond, vertices (V, 2) [px]) of an occluder's silhouette in
     each square: its camera-facing pieces projected and clipped (:func:`render.coverage.square_overlap`),
     their areas and area-weighted centroids summed; ``exact`` where it projects exactly (every vertex
     in front of the camera and on the camera's side of the receiver), ``beyond`` where it lies wholly
-    on the far side (it hides nothing)."""
+    on the far side (it hides nothing). With ``inverse`` (the footprints' A^-1, N x 2 x 2) the
+    vertices, areas and centroids are in each footprint's square frame."""
     camera_side = jnp.dot(receiver.normal, camera.position - receiver.origin)
     side_sign = jnp.where(camera_side >= 0, 1.0, -1.0).astype(center.dtype)
     pieces = occluder_pieces(occluder)
@@ -197,18 +231,18 @@ def _silhouette_coverage(occluder, camera, receiver: Receiver, center, half):
     moment = jnp.zeros_like(center)
     for piece in pieces:
         piece_px, _ = project(camera, piece.vertices)
-        piece_px = jnp.where(exact, piece_px, 0.0)
+        piece_px = _to_square_frame(jnp.where(exact, piece_px, 0.0), center, inverse)
         area_p, centroid_p = square_overlap(piece_px, center, half)
         if piece.one_sided:
             facing = jnp.dot(piece.normal, camera.position - piece.vertices[0]) > 0
             area_p = jnp.where(facing, area_p, 0.0)
         area = area + area_p
         moment = moment + area_p[:, None] * centroid_p
-    return area, moment, exact, beyond, jnp.where(exact, vertices_px, 0.0)
+    return area, moment, exact, beyond, _to_square_frame(jnp.where(exact, vertices_px, 0.0), center, inverse)
 
 
 def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0, order: int = FOOTPRINT_ORDER,
-                       receiver_from_pixel=None) -> tuple[Array, Array]:
+                       receiver_from_pixel=None, footprint_shape=None) -> tuple[Array, Array]:
     """Radiance averaged over square pixel footprints [W/(m^2 sr)], and where that average is exact.
 
     A pixel records the mean, over its square in the image plane, of the
@@ -292,6 +326,16 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
             mapping from fiducials, camera pose unknown): node points come
             from it, patches are mapped into the image by its inverse, and
             occluders are assumed not to hide the receiver anywhere.
+        footprint_shape: None (square footprints), or a 2 x 2 matrix A [1] per
+            footprint, broadcastable to broadcast(x, y).shape + (2, 2): the
+            footprint is then the parallelogram {(x, y) + A q : q in
+            [-w/2, w/2]^2} of the image, the square of a distorting lens's
+            sensor pixel seen in the ideal image
+            (:func:`render.distortion.ideal_footprints`), and the mean is
+            over it (uniform in q). Everything above holds in the square
+            frame q: nodes are mapped by A, polygons by A^-1, and areas and
+            centroids are those of that frame (A maps area fractions and
+            centroids affinely); A's determinant must be > 0.
 
     Returns:
         (radiance, valid): the footprint-mean radiance L [W/(m^2 sr)] and
@@ -310,6 +354,7 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     dtype, x, y = _footprint_centres("footprint_radiance", scene, camera, x, y, receiver_from_pixel)
     shape = x.shape
     width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
+    shape_a, shape_inverse = _shape_matrices(footprint_shape, dtype, shape)
     x, y = x.reshape(-1), y.reshape(-1)
     center = jnp.stack([x, y], axis=-1)  # (N, 2)
     half = 0.5 * width
@@ -318,10 +363,10 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     nodes, node_weights = gauss_legendre(int(order))
     d = jnp.asarray(nodes - 0.5, dtype)  # node offsets / w, (n,)
     weights = jnp.asarray(np.outer(node_weights, node_weights), dtype)  # (n, n), [i along x, j along y]
-    node_x = x[:, None, None] + (width[:, None] * d)[:, :, None]  # (N, n, n)
-    node_y = y[:, None, None] + (width[:, None] * d)[:, None, :]
-    node_x, node_y = jnp.broadcast_arrays(node_x, node_y)
-    corners = center[:, None, :] + half[:, None, None] * jnp.asarray(_SQUARE_CORNERS, dtype)  # (N, 4, 2)
+    offset_x, offset_y = jnp.broadcast_arrays((width[:, None] * d)[:, :, None], (width[:, None] * d)[:, None, :])
+    node_x, node_y = _footprint_points(center, shape_a, offset_x, offset_y)  # (N, n, n)
+    unit_corners = half[:, None, None] * jnp.asarray(_SQUARE_CORNERS, dtype)  # (N, 4, 2)
+    corners = jnp.stack(_footprint_points(center, shape_a, unit_corners[..., 0], unit_corners[..., 1]), axis=-1)
 
     if receiver_from_pixel is None:
         st, points, hits = pixel_to_receiver(camera, receiver, node_x, node_y)
@@ -379,8 +424,9 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
         corners_px, exact = _patch_corners_px(receiver, camera, None if receiver_from_pixel is None else h,
                                               None if receiver_from_pixel is None else w_center, x.shape[0])
         for k in range(patch_count):
-            area_k, centroid_k = square_overlap(corners_px[k], center, half)
-            tol = _coverage_tolerance(corners_px[k], center, half, square_area)
+            corners_k = _to_square_frame(corners_px[k], center, shape_inverse)
+            area_k, centroid_k = square_overlap(corners_k, center, half)
+            tol = _coverage_tolerance(corners_k, center, half, square_area)
             all_in = jnp.all(inside_nodes[k], axis=(-2, -1))
             any_in = jnp.any(inside_nodes[k], axis=(-2, -1))
             full = jnp.where(exact[k], area_k >= square_area - tol, all_in)
@@ -415,7 +461,8 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     partial_occluders = jnp.zeros(x.shape, jnp.int32)
     occluder_term = jnp.zeros_like(e_mean)
     for occluder, hidden in zip(occluders, hidden_nodes):
-        area_o, moment_o, exact, beyond, vertices_px = _silhouette_coverage(occluder, camera, receiver, center, half)
+        area_o, moment_o, exact, beyond, vertices_px = _silhouette_coverage(occluder, camera, receiver, center, half,
+                                                                            shape_inverse)
         nonempty = area_o != 0
         centroid_o = jnp.where(nonempty[:, None], moment_o / jnp.where(nonempty, area_o, 1.0)[:, None], center)
         tol = _coverage_tolerance(vertices_px, center, half, square_area)
@@ -473,7 +520,7 @@ def _occluder_edges(occluder, corners):
 
 
 def footprint_edges(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0,
-                    receiver_from_pixel=None) -> Array:
+                    receiver_from_pixel=None, footprint_shape=None) -> Array:
     """Which square footprints an albedo edge or an occluder silhouette crosses, exactly.
 
     A footprint holds an edge where a reference patch (a rectangle in receiver (s, t), mapped into
@@ -485,7 +532,8 @@ def footprint_edges(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1
     those footprints invalid where its nodes disagree. No irradiance is evaluated.
 
     Args:
-        scene, camera, x, y, width_px, receiver_from_pixel: as in :func:`footprint_radiance`.
+        scene, camera, x, y, width_px, receiver_from_pixel, footprint_shape: as in
+            :func:`footprint_radiance`.
 
     Returns:
         bool, shape broadcast(x, y).shape.
@@ -494,6 +542,7 @@ def footprint_edges(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1
     dtype, x, y = _footprint_centres("footprint_edges", scene, camera, x, y, receiver_from_pixel)
     shape = x.shape
     width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
+    _, shape_inverse = _shape_matrices(footprint_shape, dtype, shape)
     center = jnp.stack([x.reshape(-1), y.reshape(-1)], axis=-1)
     half = 0.5 * width
     square_area = width * width
@@ -509,17 +558,19 @@ def footprint_edges(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1
         w_center = None if h is None else h[2, 0] * center[:, 0] + h[2, 1] * center[:, 1] + h[2, 2]
         corners_px, exact = _patch_corners_px(receiver, camera, h, w_center, center.shape[0])
         for k in range(patch_count):
-            crossed = crossed | partial(square_overlap(corners_px[k], center, half)[0], corners_px[k], exact[k])
+            corners_k = _to_square_frame(corners_px[k], center, shape_inverse)
+            crossed = crossed | partial(square_overlap(corners_k, center, half)[0], corners_k, exact[k])
     if receiver_from_pixel is None:
         for occluder in scene.occluders:
-            area, _, exact, _, vertices_px = _silhouette_coverage(occluder, camera, receiver, center, half)
+            area, _, exact, _, vertices_px = _silhouette_coverage(occluder, camera, receiver, center, half,
+                                                                  shape_inverse)
             crossed = crossed | partial(area, vertices_px, exact)
     return crossed.reshape(shape)
 
 
 def shadow_kink_in_footprint(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0,
                              receiver_from_pixel=None, samples: int = KINK_SAMPLES,
-                             disk_shadow_sides: int = DISK_SHADOW_SIDES) -> Array:
+                             disk_shadow_sides: int = DISK_SHADOW_SIDES, footprint_shape=None) -> Array:
     """Where a kink of the shadowed irradiance E may cross square pixel footprints (a mask).
 
     E is smooth except across the event lines of the soft shadows, where its
@@ -574,6 +625,9 @@ def shadow_kink_in_footprint(scene: Scene, camera: PinholeCamera | None, x, y, w
             :func:`footprint_radiance`.
         samples: sample points per axis (static Python int >= 2).
         disk_shadow_sides: sides of a disk light's shadow polygon (static).
+        footprint_shape: None (squares) or the footprints' 2 x 2 shapes A, as in
+            :func:`footprint_radiance`: the samples are mapped by A, and a
+            vertex is in a footprint where A^-1 maps it into the square.
 
     Returns:
         Boolean mask, shape broadcast(x, y).shape: True where a kink may
@@ -592,14 +646,15 @@ def shadow_kink_in_footprint(scene: Scene, camera: PinholeCamera | None, x, y, w
     if not occluders:
         return jnp.zeros(shape, bool)
     width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
+    shape_a, shape_inverse = _shape_matrices(footprint_shape, dtype, shape)
     x, y = x.reshape(-1), y.reshape(-1)
     half = 0.5 * width
 
     # Sample points, (N, S) with S = samples^2, and their receiver points.
     offsets = np.linspace(-0.5, 0.5, int(samples))
     grid_x, grid_y = (jnp.asarray(g.ravel(), dtype) for g in np.meshgrid(offsets, offsets, indexing="ij"))
-    sample_x = x[:, None] + width[:, None] * grid_x
-    sample_y = y[:, None] + width[:, None] * grid_y
+    sample_x, sample_y = _footprint_points(jnp.stack([x, y], axis=-1), shape_a, width[:, None] * grid_x,
+                                           width[:, None] * grid_y)
     if receiver_from_pixel is None:
         _, points, hits = pixel_to_receiver(camera, receiver, sample_x, sample_y)
         in_view = jnp.all(hits, axis=-1)
@@ -686,8 +741,11 @@ def shadow_kink_in_footprint(scene: Scene, camera: PinholeCamera | None, x, y, w
         same_side = mapped[:, 2][None, :] * w_center[:, None] > 0  # (N, M): not across the horizon
         vertex_px = mapped[:, :2] / jnp.where(mapped[:, 2] != 0, mapped[:, 2], 1.0)[:, None]
     reach = half * (1.0 + KINK_VERTEX_MARGIN)
-    inside = (jnp.abs(vertex_px[None, :, 0] - x[:, None]) <= reach[:, None]) \
-        & (jnp.abs(vertex_px[None, :, 1] - y[:, None]) <= reach[:, None])  # NaN compares False
+    center = jnp.stack([x, y], axis=-1)
+    vertex_sq = _to_square_frame(vertex_px, center, shape_inverse)  # (M, 2), or (N, M, 2) with a shape
+    vertex_sq = jnp.broadcast_to(vertex_sq, (x.shape[0],) + vertex_px.shape)
+    inside = (jnp.abs(vertex_sq[..., 0] - x[:, None]) <= reach[:, None]) \
+        & (jnp.abs(vertex_sq[..., 1] - y[:, None]) <= reach[:, None])  # NaN compares False
     if receiver_from_pixel is not None:
         inside = inside & same_side
     flagged = flagged | jnp.any(inside, axis=-1)
