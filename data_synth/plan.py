@@ -11,13 +11,13 @@ line names the field path, the value and the unit, e.g.
 from __future__ import annotations
 
 import dataclasses
-import math
 import numbers
 from pathlib import Path
 
 import numpy as np
 
 from data_synth.markers import MarkerLayout, layout_from_dict
+from render import distortion
 from render.bayer import CFA_PATTERNS
 from render.sensor import max_dn
 from formats import fields
@@ -42,10 +42,8 @@ MAX_MONTE_CARLO_PIXELS = 128 * 96  # px: the demo camera; the Monte Carlo path c
 MAX_PSF_SIGMA_PX = 8.0  # px: bounds the rendered margin, ceil(4 sigma) px on every side
 DEFAULT_DARK_CURRENT_RATE_E_PER_S = (2.0e4, 2.0e5)  # e-/s: hot pixels of a warm CMOS sensor (see docs/capture.md)
 MAX_PRNU_RMS = 0.5  # [1]: the gain map 1 + prnu_rms z (z standard normal) must stay positive in practice
-DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")  # OpenCV's order (render.distortion)
+DISTORTION_KEYS = distortion.COEFFICIENT_NAMES  # OpenCV's order (render.distortion)
 NO_DISTORTION = (0.0, 0.0, 0.0, 0.0, 0.0)
-DISTORTION_ROUND_TRIP_PX = 1e-9  # px: undistort(distort(corner)) must return the frame's corners this closely
-DISTORTION_RADIAL_SAMPLES = 4096  # radii [0, r_corner] where d(r_d)/d(r) > 0 is checked
 
 
 class PlanError(SceneError):
@@ -344,75 +342,19 @@ def _camera(data, path) -> CameraPlan:
 
 
 def _distortion(data, path, camera: CameraPlan) -> tuple[float, ...]:
-    """The coefficients (k1, k2, p1, p2, k3) [1], checked to give an invertible map over the frame.
-
-    The frame's corners (the outer corners of the corner pixels, the sensor's
-    (+-w/2, +-h/2)) must come back from :func:`render.distortion.undistort` to
-    DISTORTION_ROUND_TRIP_PX, with d(ideal)/d(sensor) non-singular there, and
-    the radial map r_d = r (1 + k1 r^2 + k2 r^4 + k3 r^6) must increase on
-    [0, r_corner], r_corner the largest ideal normalised radius of those corners.
-    """
+    """The coefficients (k1, k2, p1, p2, k3) [1], checked to give an invertible map over the frame
+    (:func:`render.distortion.invertibility_problem`)."""
     fields.object_keys(data, path, required=(), optional=DISTORTION_KEYS)
     coefficients = tuple(fields.number(data.get(key, 0.0), f"{path}.{key}", "") for key in DISTORTION_KEYS)
     if not any(coefficients):
         return NO_DISTORTION
     shown = ", ".join(f"{key}={value:g}" for key, value in zip(DISTORTION_KEYS, coefficients))
-    k1, k2, p1, p2, k3 = coefficients
     (w, h), f = camera.sensor_size_m, camera.focal_length_m
-    sensor = np.array([[-w, -h], [w, -h], [w, h], [-w, h]]) / (2.0 * f)  # normalised sensor corners [1]
-    ideal = _undistort_normalised(coefficients, sensor)
-    returned = _distort_normalised(coefficients, ideal)
-    scale = np.array([camera.resolution[0] / w, camera.resolution[1] / h]) * f  # (fx, fy) [px]
-    error = float(np.max(np.abs((returned - sensor) * scale))) if np.all(np.isfinite(returned)) else math.inf
-    if not error <= DISTORTION_ROUND_TRIP_PX:
-        raise PlanError(f"{path} must be invertible over the frame: undistort misses the frame's corners by "
-                        f"{error:.3g} px (> {DISTORTION_ROUND_TRIP_PX:g} px), got {shown}")
-    from render.distortion import LensDistortion, _normalised_jacobian
-
-    a, b, c, e = _normalised_jacobian(_numpy_distortion(coefficients, LensDistortion), ideal[:, 0], ideal[:, 1])
-    if not np.all(a * e - b * c > 0.0):
-        raise PlanError(f"{path} must be invertible over the frame: the map folds over (det d(sensor)/d(ideal) "
-                        f"<= 0) at a frame corner, got {shown}")
-    radius = float(np.max(np.hypot(ideal[:, 0], ideal[:, 1])))
-    r = np.linspace(0.0, radius, DISTORTION_RADIAL_SAMPLES)
-    slope = 1.0 + r**2 * (3.0 * k1 + r**2 * (5.0 * k2 + 7.0 * k3 * r**2))  # d(r_d)/d(r)
-    if not np.all(slope > 0.0):
-        where = float(r[np.argmax(~(slope > 0.0))])
-        raise PlanError(f"{path} must be monotonic over the frame: d(r_d)/d(r) <= 0 at the normalised radius "
-                        f"{where:.4g}, inside the ideal radius {radius:.4g} of the frame corners, got {shown}")
+    focal_px = (f * camera.resolution[0] / w, f * camera.resolution[1] / h)
+    problem = distortion.invertibility_problem(coefficients, focal_px, camera.resolution)
+    if problem is not None:
+        raise PlanError(f"{path} must be invertible over the frame: {problem}, got {shown}")
     return coefficients
-
-
-def _distort_normalised(coefficients, xy: np.ndarray) -> np.ndarray:
-    """Distorted normalised coordinates (N, 2) of ideal ones (float64 NumPy, the formula of
-    :mod:`render.distortion`)."""
-    from render.distortion import LensDistortion, _normalised_distortion
-
-    d = _numpy_distortion(coefficients, LensDistortion)
-    return np.stack(_normalised_distortion(d, xy[:, 0], xy[:, 1]), axis=-1)
-
-
-def _undistort_normalised(coefficients, xy: np.ndarray) -> np.ndarray:
-    """Ideal normalised coordinates (N, 2) of distorted ones: the Newton steps of
-    :func:`render.distortion.undistort`, in float64 NumPy (independent of jax_enable_x64)."""
-    from render.distortion import UNDISTORT_STEPS, LensDistortion, _normalised_distortion, _normalised_jacobian
-
-    d = _numpy_distortion(coefficients, LensDistortion)
-    u, v = xy[:, 0].copy(), xy[:, 1].copy()
-    with np.errstate(all="ignore"):  # a diverging Newton gives inf or NaN: caught by the round-trip test
-        for _ in range(UNDISTORT_STEPS):
-            du, dv = _normalised_distortion(d, u, v)
-            a, b, c, e = _normalised_jacobian(d, u, v)
-            ru, rv = du - xy[:, 0], dv - xy[:, 1]
-            det = a * e - b * c
-            u, v = u - (e * ru - b * rv) / det, v - (a * rv - c * ru) / det
-    return np.stack([u, v], axis=-1)
-
-
-def _numpy_distortion(coefficients, cls):
-    k1, k2, p1, p2, k3 = coefficients
-    return cls(focal_px=np.ones(2), principal_point_px=np.zeros(2), radial=np.array([k1, k2, k3]),
-               tangential=np.array([p1, p2]))
 
 
 def _sensor(data, path) -> SensorPlan:

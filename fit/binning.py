@@ -44,13 +44,13 @@ def straddling_blocks(capture, scenes) -> np.ndarray:
     # the blocks' squares: b raw pixels wide, centred on the block's geometric centre
     rows, columns = np.indices(shape)
     x_center, y_center = columns * b + 0.5 * (b - 1), rows * b + 0.5 * (b - 1)
-    return np.stack([evaluate.map_values(capture, p, lambda camera, x, y, homography, scene=scene: _edges(
-        scene, camera, x, y, float(b), homography), (x_center, y_center)) for p, scene in enumerate(scenes)])
+    return np.stack([evaluate.map_values(capture, p, lambda camera, x, y, homography, shape, scene=scene: _edges(
+        scene, camera, x, y, float(b), homography, shape), (x_center, y_center)) for p, scene in enumerate(scenes)])
 
 
 @jax.jit
-def _edges(scene, camera, x, y, width_px, homography):
-    return footprint_edges(scene, camera, x, y, width_px, homography)
+def _edges(scene, camera, x, y, width_px, homography, shape=None):
+    return footprint_edges(scene, camera, x, y, width_px, homography, shape)
 
 
 # Values rendered per model evaluation (poses x values per pose) up to which a fit runs unbinned when

@@ -33,6 +33,7 @@ from render.sensor import Sensor
 
 from fit import camera_units as camera_units_
 from fit import dark as dark_signal
+from fit import lens
 from formats.scene_file import scene_from_dict
 
 FORMAT_VERSION = 1
@@ -110,6 +111,10 @@ class Capture:
         excluded: (F, ny, nx) bool, values left out of every use for what they see: the printed
             markers of capture.json's ``markers`` layout (their squares grown by
             ``markers_mask_margin_px``, mapped by each pose's homography); None: none.
+        distortion: capture.json's ``camera.distortion`` as a
+            :class:`render.distortion.LensDistortion` (NumPy float64), or None: a value at sensor
+            coordinates (x_px, y_px) sees the ideal camera's ray through their undistortion
+            (:meth:`ideal_values`); the homographies map ideal pixels to the receiver.
     """
 
     directory: Path
@@ -138,6 +143,13 @@ class Capture:
     suspect: np.ndarray | None = None
     camera_units: camera_units_.ChannelBalance | None = None
     excluded: np.ndarray | None = None
+    distortion: object = None
+
+    def ideal_values(self, x=None, y=None):
+        """(x_i, y_i, shape) of the values (or of sensor coordinates x, y [px]) in the ideal image:
+        their undistorted centres [px] and footprint shapes d(ideal)/d(sensor) (..., 2, 2); the
+        coordinates themselves and None without a lens distortion (:func:`fit.lens.ideal_footprints`)."""
+        return lens.ideal_footprints(self.distortion, self.x_px if x is None else x, self.y_px if y is None else y)
 
     def pose_scenes(self, fill: dict | None = None) -> tuple:
         """Every pose's :class:`render.scene.Scene` (float64), its unknown (null) fields set from
@@ -188,7 +200,8 @@ class Capture:
         (P, ny, nx, 2); else None."""
         if self.homographies is None:
             return None
-        points = np.stack([self.x_px, self.y_px, np.ones_like(self.x_px)], axis=-1)
+        x, y, _ = self.ideal_values()
+        points = np.stack([x, y, np.ones_like(x)], axis=-1)
         mapped = np.einsum("pij,...j->p...i", self.homographies, points)
         return mapped[..., :2] / mapped[..., 2:]
 
@@ -258,6 +271,10 @@ def load_capture(directory, binning: int = 1) -> Capture:
         raise CaptureError(f"{CAPTURE_FILE}: camera.pixel_mapping must be one of {', '.join(PIXEL_MAPPINGS)}, "
                            f"got {mapping!r}")
     camera = _camera(camera_doc, mapping, (nx, ny))
+    try:
+        distortion = lens.from_document(camera_doc.get("distortion"), camera)
+    except lens.LensError as error:
+        raise CaptureError(f"{CAPTURE_FILE}: {error}") from None
     offset_hot = dark_signal.intercept_hot(signal, exposure_s, pose, clipped, sensor) | dark_hot
     neighbour_hot = dark_signal.neighbour_hot(signal, exposure_s, clipped, sensor, prnu)
     hot = offset_hot | neighbour_hot
@@ -271,8 +288,8 @@ def load_capture(directory, binning: int = 1) -> Capture:
         responsivity = float(sensor.gain) * balance.ratio
         sensor = dataclasses.replace(sensor, responsivity=jnp.asarray(responsivity, jnp.float64))
     response = (np.asarray(responsivity)[cfa_channels(pattern, (ny, nx))]
-                * _illumination(directory, document, camera))
-    homographies = _fiducial_homographies(document) if mapping == "fiducials" else None
+                * _illumination(directory, document, camera, distortion))
+    homographies = _fiducial_homographies(document, distortion) if mapping == "fiducials" else None
     capture = Capture(
         directory=directory, document=document, signal=signal, exposure_s=exposure_s, pose=pose,
         clipped=clipped, hot=hot, camera=camera, sensor=sensor, x_px=x, y_px=y, response=response,
@@ -284,7 +301,8 @@ def load_capture(directory, binning: int = 1) -> Capture:
         dark_rate_dn_per_s=None if dark is None else dark.rate_dn_per_s,
         dark_exposure_s=() if dark is None else dark.exposure_s,
         suspect=neighbour_hot & ~offset_hot, camera_units=balance,
-        excluded=_excluded(document, pose, (ny, nx), homographies, camera),
+        excluded=_excluded(document, pose, (ny, nx), homographies, camera, distortion),
+        distortion=distortion,
     )
     return capture if binning == 1 else binned(capture, binning)
 
@@ -336,9 +354,9 @@ def receiver_coordinates(capture: Capture, scenes) -> np.ndarray:
     if capture.homographies is not None:
         return capture.receiver_st()
     out = []
+    x, y, _ = capture.ideal_values()
     for scene in scenes:
-        st, _, hits = pixel_to_receiver(capture.camera, scene.receiver, jnp.asarray(capture.x_px),
-                                        jnp.asarray(capture.y_px))
+        st, _, hits = pixel_to_receiver(capture.camera, scene.receiver, jnp.asarray(x), jnp.asarray(y))
         out.append(np.where(np.asarray(hits)[..., None], np.asarray(st, np.float64), np.nan))
     return np.stack(out)
 
@@ -415,14 +433,15 @@ def _camera(camera_doc, mapping, resolution) -> PinholeCamera:
                    *intrinsics, dtype=jnp.float64)
 
 
-def _excluded(document, frame_pose, shape, homographies, camera) -> np.ndarray | None:
+def _excluded(document, frame_pose, shape, homographies, camera, distortion=None) -> np.ndarray | None:
     """(F, ny, nx) bool: pixels that see a printed marker, and with the fiducial mapping those whose
     line of sight an occluder hides (:func:`hidden_by_occluders`); None where there are neither."""
-    markers = _marker_pixels(document, frame_pose, shape, homographies, camera)
+    markers = _marker_pixels(document, frame_pose, shape, homographies, camera, distortion)
     if homographies is None or not any(p["scene"].get("occluders") for p in document["poses"]):
         return markers
     unknown = document.get("unknown", ())
-    hidden = np.stack([hidden_by_occluders(homographies[p], camera, _filled(pose_doc["scene"], unknown), shape)
+    hidden = np.stack([hidden_by_occluders(homographies[p], camera, _filled(pose_doc["scene"], unknown), shape,
+                                           distortion=distortion)
                        for p, pose_doc in enumerate(document["poses"])])[np.asarray(frame_pose)]
     return hidden if markers is None else markers | hidden
 
@@ -451,11 +470,13 @@ def camera_center_from_homography(receiver_from_pixel, camera) -> np.ndarray:
     return center if center[2] > 0 else center * np.array([1.0, 1.0, -1.0])
 
 
-def hidden_by_occluders(receiver_from_pixel, camera, scene_doc, shape, margin_px: int = OCCLUDED_VIEW_MARGIN_PX):
+def hidden_by_occluders(receiver_from_pixel, camera, scene_doc, shape, margin_px: int = OCCLUDED_VIEW_MARGIN_PX,
+                        distortion=None):
     """(ny, nx) bool: pixels whose line of sight to the receiver point the fiducial homography maps
     them to is blocked by an occluder, seen from the camera centre the homography and the
     intrinsics give (:func:`camera_center_from_homography`), grown by ``margin_px`` pixels (the
-    centre's error with approximate intrinsics, and the footprint)."""
+    centre's error with approximate intrinsics, and the footprint). With a lens ``distortion``
+    the homography maps the pixels' undistorted centres."""
     from scipy.ndimage import binary_dilation
     from render.raytrace import visible
 
@@ -466,6 +487,7 @@ def hidden_by_occluders(receiver_from_pixel, camera, scene_doc, shape, margin_px
         + n * np.asarray(receiver.normal)
     ny, nx = shape
     x, y = np.meshgrid(np.arange(nx, dtype=np.float64), np.arange(ny, dtype=np.float64), indexing="xy")
+    x, y, _ = lens.ideal_footprints(distortion, x, y)
     mapped = np.stack([x, y, np.ones_like(x)], axis=-1) @ np.asarray(receiver_from_pixel, np.float64).T
     st = mapped[..., :2] / mapped[..., 2:]
     points = (np.asarray(receiver.origin) + st[..., :1] * np.asarray(receiver.u_axis)
@@ -476,7 +498,7 @@ def hidden_by_occluders(receiver_from_pixel, camera, scene_doc, shape, margin_px
     return binary_dilation(hidden, iterations=margin_px) if margin_px > 0 and hidden.any() else hidden
 
 
-def _marker_pixels(document, frame_pose, shape, homographies, camera) -> np.ndarray | None:
+def _marker_pixels(document, frame_pose, shape, homographies, camera, distortion=None) -> np.ndarray | None:
     """(F, ny, nx) bool: the pixels that see a printed marker (capture.json ``markers``), or None."""
     layout_doc = document.get("markers")
     if layout_doc is None:
@@ -498,7 +520,7 @@ def _marker_pixels(document, frame_pose, shape, homographies, camera) -> np.ndar
         else:
             receiver = scene_from_dict(_filled(pose_doc["scene"], document.get("unknown", ())))[0].receiver
             receiver_from_pixel = np.linalg.inv(np.asarray(receiver_homography(camera, receiver), np.float64))
-        per_pose.append(markers.marker_mask(receiver_from_pixel, layout, shape, float(margin)))
+        per_pose.append(markers.marker_mask(receiver_from_pixel, layout, shape, float(margin), distortion=distortion))
     return np.stack([per_pose[p] for p in frame_pose])
 
 
@@ -531,10 +553,12 @@ def _responsivity(sensor_doc) -> np.ndarray | None:
     return k
 
 
-def _fiducial_homographies(document) -> np.ndarray:
+def _fiducial_homographies(document, distortion=None) -> np.ndarray:
     """Each pose's projective map pixel (x, y) -> receiver (s, t) [m] from its fiducials
     (pixel_xy -> receiver_st_m): scikit-image's normalised DLT, then least squares on the pixel
-    residuals (:func:`fit.mapping_uncertainty.homography_fit`), (P, 3, 3)."""
+    residuals (:func:`fit.mapping_uncertainty.homography_fit`), (P, 3, 3). With a lens
+    ``distortion`` the fiducials' (sensor) pixels are undistorted first: the map is from the
+    ideal image."""
     from skimage.transform import ProjectiveTransform  # only captures mapped by fiducials need it
 
     out = []
@@ -552,6 +576,7 @@ def _fiducial_homographies(document) -> np.ndarray:
         if pixel.shape != (len(fiducials), 2) or st.shape != pixel.shape or not np.all(np.isfinite(pixel + st)):
             raise CaptureError(f"{CAPTURE_FILE}: poses[{p}].fiducials: each needs pixel_xy [px] and "
                                f"receiver_st_m [m], two finite numbers each")
+        pixel = lens.undistort_pixels(distortion, pixel)
         transform = ProjectiveTransform.from_estimate(pixel, st)
         if not transform:
             raise CaptureError(f"{CAPTURE_FILE}: poses[{p}].fiducials: no projective transform fits them "
@@ -705,8 +730,9 @@ def _not_covered(exposure_s, dark) -> str:
             f"{dark_signal.DARK_EXTRAPOLATION:g} x the longest)")
 
 
-def _illumination(directory, document, camera) -> np.ndarray:
-    """Relative illumination a [1] of every pixel: cos^4 (from the intrinsics) times the flat field."""
+def _illumination(directory, document, camera, distortion=None) -> np.ndarray:
+    """Relative illumination a [1] of every pixel: cos^4 (from the intrinsics, of the pixel's ideal
+    ray) times the flat field."""
     optics = document["optics"]
     x, y = pixel_centers(camera)
     flat = None
@@ -718,5 +744,6 @@ def _illumination(directory, document, camera) -> np.ndarray:
         if flat.shape != x.shape:
             raise CaptureError(f"{CAPTURE_FILE}: optics.flat_field has shape {flat.shape}, the frames {x.shape}")
     cos4 = optics.get("relative_illumination", "none") == "cos4"
-    return np.asarray(relative_illumination(camera, x, y, cos4=cos4,
+    x, y, _ = lens.ideal_footprints(distortion, np.asarray(x), np.asarray(y))
+    return np.asarray(relative_illumination(camera, jnp.asarray(x), jnp.asarray(y), cos4=cos4,
                                             flat_field=None if flat is None else jnp.asarray(flat)))

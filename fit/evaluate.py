@@ -68,22 +68,24 @@ def canonical_view(camera, homography=None, dtype=jnp.float64):
 
 def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Measurement):
     """(radiance, tangents), jitted, of one chunk of CHUNK values of one pose:
-    ``radiance(theta, scene, base_center, camera, x, y, st, homography, width_px)`` -> L (CHUNK,) and
+    ``radiance(theta, scene, base_center, camera, x, y, st, homography, width_px, shape)`` -> L (CHUNK,) and
     ``tangents(...)`` -> (L, dL/dtheta (CHUNK, P)), before any PSF. Compiled once per structure (the
     free parameters, the pixel mapping, the measurement kind and node order; and the scene's pytree
-    structure, its dtype), shared by every pose, every chunk and every capture size and binning."""
+    structure, its dtype), shared by every pose, every chunk and every capture size and binning.
+    ``shape``: None, or the footprints' shapes (CHUNK, 2, 2) of a distorting lens (another
+    structure: compiled apart)."""
     key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
            mapping, measurement.kind, measurement.order)
     if key not in _PROGRAMS:
-        def radiance(theta, scene, base_center, camera, x, y, st, homography, width_px):
+        def radiance(theta, scene, base_center, camera, x, y, st, homography, width_px, shape=None):
             theta = theta.astype(x.dtype)  # the solver's float64 theta in a float32 model
             fitted = model.apply(theta, layout, scene, base_center)
             return model.value_radiance(fitted, camera, x, y, st, homography, mapping, measurement.kind,
-                                        measurement.order, width_px)
+                                        measurement.order, width_px, shape)
 
         emission, albedo, geometric = linear_columns(layout)
 
-        def tangents(theta, scene, base_center, camera, x, y, st, homography, width_px):
+        def tangents(theta, scene, base_center, camera, x, y, st, homography, width_px, shape=None):
             theta = theta.astype(x.dtype)
 
             def seen(t):  # (L, B): B = L with the receiver's albedo 1 and its patches' 0 (dL / d rho)
@@ -95,7 +97,8 @@ def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Mea
                 def with_albedos(rho, patch_rho):
                     painted = dataclasses.replace(receiver, albedo=rho, patch_albedos=patch_rho)
                     return model.value_radiance(dataclasses.replace(fitted, receiver=painted), camera, x, y, st,
-                                                homography, mapping, measurement.kind, measurement.order, width_px)
+                                                homography, mapping, measurement.kind, measurement.order, width_px,
+                                                shape)
 
                 # the irradiance does not depend on the albedos: vmap leaves it unbatched (computed once)
                 return jax.vmap(with_albedos)(albedos, patches)
@@ -175,17 +178,23 @@ def by_chunks(function, count: int, per_value: tuple, chunk: int = CHUNK):
 
 
 def map_values(capture, p: int, function, coordinates=None) -> np.ndarray:
-    """``function(camera, x, y, homography)`` over every value of pose p of a capture, (ny, nx): in
-    fixed chunks, on the canonical view of its camera (:func:`canonical_view`; homography None with
-    the camera mapping), so that captures of any size share its compilation. ``coordinates``:
-    (x, y) [px] arrays (ny, nx) in place of the values' own centres."""
+    """``function(camera, x, y, homography, shape)`` over every value of pose p of a capture,
+    (ny, nx): in fixed chunks, on the canonical view of its camera (:func:`canonical_view`;
+    homography None with the camera mapping), so that captures of any size share its compilation.
+    x, y are the values' centres in the ideal image and ``shape`` their footprints' shapes
+    (CHUNK, 2, 2) with a lens distortion, else None (:meth:`fit.capture_file.Capture.ideal_values`).
+    ``coordinates``: sensor (x, y) [px] arrays (ny, nx) in place of the values' own centres."""
     homographies = capture.homographies
     camera, (dx, dy), homography = canonical_view(
         capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
-    x, y = (capture.x_px, capture.y_px) if coordinates is None else coordinates
-    shape = np.shape(x)
-    return by_chunks(lambda xs, ys: function(camera, jnp.asarray(xs), jnp.asarray(ys), homography),
-                     int(np.size(x)), (np.ravel(x) + dx, np.ravel(y) + dy)).reshape(shape)
+    x, y, footprint = capture.ideal_values(*(() if coordinates is None else coordinates))
+    size = np.shape(x)
+    per_value = (np.ravel(x) + dx, np.ravel(y) + dy)
+    if footprint is None:
+        return by_chunks(lambda xs, ys: function(camera, jnp.asarray(xs), jnp.asarray(ys), homography, None),
+                         int(np.size(x)), per_value).reshape(size)
+    return by_chunks(lambda xs, ys, a: function(camera, jnp.asarray(xs), jnp.asarray(ys), homography, jnp.asarray(a)),
+                     int(np.size(x)), per_value + (footprint.reshape(-1, 2, 2),)).reshape(size)
 
 
 @dataclasses.dataclass
@@ -236,8 +245,11 @@ class PoseByPose:
         self._count = x.size
         if self._psf:
             self._coordinates = (np.asarray(self.data.psf_x), np.asarray(self.data.psf_y))
+            shape = self.data.psf_footprint_shape
         else:
             self._coordinates = (x, y)
+            shape = self.data.footprint_shape
+        self._footprint_shape = None if shape is None else np.asarray(shape)
         # the values each pose's residuals need: those a frame of the pose weights (with a PSF, all)
         self._rendered = {p: (np.arange(self._coordinates[0].size) if self._psf
                               else np.flatnonzero((self._weight[self._frames[p]] > 0).any(axis=0)))
@@ -257,7 +269,8 @@ class PoseByPose:
         return dataclasses.replace(self, data=data)
 
     def _inputs(self, p: int, index) -> tuple:
-        """Per-value inputs (x, y, receiver (s, t)) of the values ``index`` of pose p, in the model dtype."""
+        """Per-value inputs (x, y, receiver (s, t)[, footprint shape]) of the values ``index`` of pose
+        p, in the model dtype."""
         x, y = self._coordinates
         x, y = x + self._shift[0], y + self._shift[1]
         st = self.data.receiver_st
@@ -265,16 +278,19 @@ class PoseByPose:
             st = np.asarray(st[p])[index]
         else:
             st = np.zeros((index.size, 2))
-        return (x[index].astype(self._dtype), y[index].astype(self._dtype), st.astype(self._dtype))
+        inputs = (x[index].astype(self._dtype), y[index].astype(self._dtype), st.astype(self._dtype))
+        if self._footprint_shape is not None:
+            inputs = inputs + (self._footprint_shape[index].astype(self._dtype),)
+        return inputs
 
     def _pose_call(self, program, theta, p: int, index):
         homography = self._homography[p]
         width = jnp.asarray(self.measurement.width_px, self._dtype)
         theta = jnp.asarray(theta)
 
-        def call(x, y, st):
+        def call(x, y, st, shape=None):
             return program(theta, self.scenes[p], self.base_center, self._camera, jnp.asarray(x), jnp.asarray(y),
-                           jnp.asarray(st), homography, width)
+                           jnp.asarray(st), homography, width, None if shape is None else jnp.asarray(shape))
 
         return by_chunks(call, index.size, self._inputs(p, index))
 

@@ -147,8 +147,8 @@ def footprint_valid(capture: Capture, scenes, measurement: model.Measurement) ->
         return np.ones((len(scenes),) + shape, bool)
     out = []
     for p, scene in enumerate(scenes):
-        valid = _pose_map(capture, p, lambda camera, x, y, homography: _validity(
-            scene, camera, x, y, measurement.width_px, measurement.order, homography))
+        valid = _pose_map(capture, p, lambda camera, x, y, homography, shape: _validity(
+            scene, camera, x, y, measurement.width_px, measurement.order, homography, shape))
         if measurement.psf_sigma_px > 0.0:
             radius = model.psf_radius_px(measurement.psf_sigma_px)
             valid = ~ndimage.binary_dilation(~valid, structure=np.ones((3, 3), bool), iterations=radius)
@@ -157,13 +157,14 @@ def footprint_valid(capture: Capture, scenes, measurement: model.Measurement) ->
 
 
 def _pose_map(capture: Capture, p: int, function) -> np.ndarray:
-    """``function(camera, x, y, homography)`` over every value of pose p (:func:`fit.evaluate.map_values`)."""
+    """``function(camera, x, y, homography, shape)`` over every value of pose p
+    (:func:`fit.evaluate.map_values`)."""
     return evaluate.map_values(capture, p, function)
 
 
 @functools.partial(jax.jit, static_argnames=("order",))
-def _validity(scene, camera, x, y, width_px, order, homography):
-    return footprint_radiance(scene, camera, x, y, width_px, order, homography)[1]
+def _validity(scene, camera, x, y, width_px, order, homography, shape=None):
+    return footprint_radiance(scene, camera, x, y, width_px, order, homography, shape)[1]
 
 
 def fitted_mask(capture: Capture, scenes, measurement: model.Measurement | None = None,
@@ -188,22 +189,26 @@ def observations(capture: Capture, scenes, measurement: model.Measurement | None
         signal, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
     st = capture.receiver_st()
     empty = jnp.zeros(0)
-    psf_x, psf_y = _psf_grid(capture, measurement)
+    psf_x, psf_y, psf_shape = _psf_grid(capture, measurement)
+    x, y, shape = capture.ideal_values()  # the values as the renderer's ideal camera sees them
     return model.Observations(
         signal=jnp.asarray(signal), weight=jnp.asarray(weight), exposure=jnp.asarray(capture.exposure_s),
-        x=jnp.asarray(capture.x_px).ravel(), y=jnp.asarray(capture.y_px).ravel(),
+        x=jnp.asarray(x).ravel(), y=jnp.asarray(y).ravel(),
         response=jnp.asarray(capture.response).ravel(),
         receiver_st=empty if st is None else jnp.asarray(st.reshape(len(st), count, 2)),
         homographies=empty if capture.homographies is None else jnp.asarray(capture.homographies),
         psf_x=psf_x, psf_y=psf_y,
+        footprint_shape=None if shape is None else jnp.asarray(shape.reshape(count, 2, 2)),
+        psf_footprint_shape=psf_shape,
     )
 
 
 def _psf_grid(capture: Capture, measurement: model.Measurement):
-    """The values' grid widened by the PSF kernel's radius (flattened x, y [px]), or empty arrays:
-    the margin at the geometric block centres, the interior at the values' own centres."""
+    """The values' grid widened by the PSF kernel's radius (flattened x, y [px] in the ideal image,
+    and with a lens distortion the footprints' shapes, else None), or empty arrays and None: the
+    margin at the geometric block centres, the interior at the values' own centres."""
     if measurement.psf_sigma_px == 0.0:
-        return jnp.zeros(0), jnp.zeros(0)
+        return jnp.zeros(0), jnp.zeros(0), None
     m = model.psf_radius_px(measurement.psf_sigma_px)
     b = capture.binning
     ny, nx = capture.x_px.shape
@@ -212,7 +217,9 @@ def _psf_grid(capture: Capture, measurement: model.Measurement):
     y = (rows + 0.5) * b - 0.5
     x[m:m + ny, m:m + nx] = capture.x_px
     y[m:m + ny, m:m + nx] = capture.y_px
-    return jnp.asarray(x.ravel()), jnp.asarray(y.ravel())
+    x, y, shape = capture.ideal_values(x, y)
+    return (jnp.asarray(x.ravel()), jnp.asarray(y.ravel()),
+            None if shape is None else jnp.asarray(shape.reshape(-1, 2, 2)))
 
 
 def _functions(layout, frame_pose, mapping, solver, max_iterations, measurement: model.Measurement | None = None):
@@ -559,8 +566,8 @@ def kink_free(capture: Capture, scenes, measurement: model.Measurement) -> np.nd
         return np.ones((len(capture.signal), capture.x_px.size), bool)
     per_pose = []
     for p, scene in enumerate(scenes):
-        kinks = _pose_map(capture, p, lambda camera, x, y, homography: _kinks(
-            scene, camera, x, y, measurement.width_px, homography))
+        kinks = _pose_map(capture, p, lambda camera, x, y, homography, shape: _kinks(
+            scene, camera, x, y, measurement.width_px, homography, shape))
         if measurement.psf_sigma_px > 0.0:
             kinks = ndimage.binary_dilation(kinks, structure=np.ones((3, 3), bool),
                                             iterations=int(np.ceil(2.0 * measurement.psf_sigma_px)))
@@ -569,8 +576,8 @@ def kink_free(capture: Capture, scenes, measurement: model.Measurement) -> np.nd
 
 
 @jax.jit
-def _kinks(scene, camera, x, y, width_px, homography):
-    return shadow_kink_in_footprint(scene, camera, x, y, width_px, homography)
+def _kinks(scene, camera, x, y, width_px, homography, shape=None):
+    return shadow_kink_in_footprint(scene, camera, x, y, width_px, homography, footprint_shape=shape)
 
 
 KINK_ROUNDS = 3  # times the kink mask is recomputed from the fitted scenes before it must be stable

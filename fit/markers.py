@@ -507,7 +507,7 @@ def _fit_pixel_from_receiver(st: np.ndarray, px: np.ndarray) -> np.ndarray:
     return np.append(solution.x, 1.0).reshape(3, 3)
 
 
-def marker_homography(detections, layout, frame_label: str) -> MarkerFit:
+def marker_homography(detections, layout, frame_label: str, distortion=None) -> MarkerFit:
     """The pixel-to-receiver homography of a frame from its detected markers.
 
     All corners of the markers found are fitted together. A marker whose
@@ -519,6 +519,9 @@ def marker_homography(detections, layout, frame_label: str) -> MarkerFit:
         detections: from :func:`detect_markers`.
         layout: the :class:`formats.marker_layout.MarkerLayout` (or its JSON object).
         frame_label: names the frame in messages, e.g. "frames/frame_003.dng".
+        distortion: a lens distortion (:mod:`fit.lens`), or None: with one, the detected
+            (sensor) corners are undistorted first, and the homography and its residuals are
+            those of the ideal image.
 
     Returns:
         :class:`MarkerFit`.
@@ -540,6 +543,10 @@ def marker_homography(detections, layout, frame_label: str) -> MarkerFit:
     while True:
         st = np.concatenate([receiver_corners[d.id] for d in candidates])
         px = np.concatenate([d.corners_px for d in candidates])
+        if distortion is not None:
+            from fit import lens
+
+            px = lens.undistort_pixels(distortion, px)
         pixel_from_receiver = _fit_pixel_from_receiver(st, px)
         errors = np.linalg.norm(_apply(pixel_from_receiver, st) - px, axis=1).reshape(-1, 4)
         worst = int(np.argmax(errors.max(axis=1)))
@@ -566,26 +573,28 @@ def marker_homography(detections, layout, frame_label: str) -> MarkerFit:
 
 
 def pose_markers(mosaics, exposures_s, black_level_dn, white_level_dn, cfa_pattern: str, layout,
-                 label: str, psf_sigma_px: float = 0.0) -> tuple[MarkerFit, list[Detection]]:
+                 label: str, psf_sigma_px: float = 0.0, distortion=None) -> tuple[MarkerFit, list[Detection]]:
     """Detect the markers of one pose in its combined frames (:func:`combine_frames`) and fit the homography.
 
     Args:
         mosaics, exposures_s: the pose's frames [DN] and exposure times [s].
         label: names the pose's frames in messages, e.g.
             "frames/frame_002.dng, frames/frame_003.dng".
+        distortion: the lens's, or None (:func:`marker_homography`).
 
     Returns:
         (:class:`MarkerFit`, the detections).
     """
     combined = combine_frames(mosaics, exposures_s, black_level_dn, white_level_dn)
     detections = detect_markers(combined, black_level_dn, cfa_pattern, layout, None, psf_sigma_px=psf_sigma_px)
-    return marker_homography(detections, layout, label), detections
+    return marker_homography(detections, layout, label, distortion), detections
 
 
 # --- mask -----------------------------------------------------------------------------------------
 
 
-def marker_mask(receiver_from_pixel, layout, shape, margin_px: float = DEFAULT_MASK_MARGIN_PX) -> np.ndarray:
+def marker_mask(receiver_from_pixel, layout, shape, margin_px: float = DEFAULT_MASK_MARGIN_PX,
+                distortion=None) -> np.ndarray:
     """Pixels whose square, grown by ``margin_px`` on every side, touches a marker's square.
 
     The marker square (border included) maps to a quadrilateral in the image
@@ -599,6 +608,9 @@ def marker_mask(receiver_from_pixel, layout, shape, margin_px: float = DEFAULT_M
         layout: the marker layout.
         shape: (ny, nx) of the frame.
         margin_px: m [px] >= 0: the PSF's reach and the corners' uncertainty.
+        distortion: a lens distortion (:mod:`fit.lens`), or None. With one, H maps the ideal
+            image, and a pixel is tested at its undistorted centre with its square grown by
+            the footprints' largest reach (:func:`fit.lens.largest_reach`): conservative.
 
     Returns:
         bool (ny, nx), True where the pixel is to be left out of the fit.
@@ -609,11 +621,23 @@ def marker_mask(receiver_from_pixel, layout, shape, margin_px: float = DEFAULT_M
     ny, nx = shape
     pixel_from_receiver = np.linalg.inv(np.asarray(receiver_from_pixel, np.float64))
     reach = 0.5 + float(margin_px)
+    centres = None
+    if distortion is not None:
+        from fit import lens
+
+        grid_x, grid_y = np.meshgrid(np.arange(nx, dtype=np.float64), np.arange(ny, dtype=np.float64))
+        ideal_x, ideal_y, footprint = lens.ideal_footprints(distortion, grid_x, grid_y)
+        centres = np.stack([ideal_x, ideal_y], axis=-1)
+        reach = reach * lens.largest_reach(footprint)
     shifts = reach * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
     mask = np.zeros((ny, nx), bool)
     for square in corners_st(layout):
         quad = _apply(pixel_from_receiver, square)
         hull = scipy.spatial.ConvexHull((quad[:, None, :] + shifts[None]).reshape(-1, 2))
+        if centres is not None:  # every pixel's ideal centre against the hull (the lens moves them)
+            points = centres.reshape(-1, 2)
+            mask |= np.all(points @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-9, axis=1).reshape(ny, nx)
+            continue
         low = np.maximum(np.floor(hull.points.min(axis=0)).astype(int), 0)
         high = np.minimum(np.ceil(hull.points.max(axis=0)).astype(int), [nx - 1, ny - 1])
         if np.any(high < low):

@@ -224,6 +224,11 @@ class Observations:
             homography (P, 3, 3); else an empty (0,) array.
         psf_x, psf_y: with a PSF, the coordinates [px] of the values' grid
             widened by the kernel radius on every side, flattened; else empty.
+        footprint_shape, psf_footprint_shape: with a lens distortion, the
+            footprints' shapes d(ideal)/d(sensor) (N, 2, 2) of the values and
+            of the PSF's grid (``x``, ``y`` and ``psf_x``, ``psf_y`` are then
+            the ideal, undistorted centres: :meth:`fit.capture_file.Capture.ideal_values`);
+            else None.
     """
 
     signal: jax.Array
@@ -236,6 +241,8 @@ class Observations:
     homographies: jax.Array = None
     psf_x: jax.Array = None
     psf_y: jax.Array = None
+    footprint_shape: jax.Array = None
+    psf_footprint_shape: jax.Array = None
 
 
 jax.tree_util.register_dataclass(Observations, data_fields=[f.name for f in dataclasses.fields(Observations)],
@@ -285,20 +292,24 @@ def psf_radius_px(sigma_px: float) -> int:
     return psf.psf_radius_px(sigma_px)
 
 
-def _chunked(function, x, y, chunk: int):
-    """function(x, y) over (N,) coordinates, ``chunk`` values per step of a lax.map (padded)."""
+def _chunked(function, x, y, chunk: int, shape=None):
+    """function(x, y, shape) over (N,) coordinates (and None or (N, 2, 2) footprint shapes),
+    ``chunk`` values per step of a lax.map (padded)."""
     count = x.shape[0]
     if count <= chunk:
-        return function(x, y)
+        return function(x, y, shape)
     steps = -(-count // chunk)
     pad = steps * chunk - count
-    xs = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad,))]).reshape(steps, chunk)
-    ys = jnp.concatenate([y, jnp.broadcast_to(y[-1:], (pad,))]).reshape(steps, chunk)
-    return jax.lax.map(lambda xy: function(*xy), (xs, ys)).reshape(-1)[:count]
+
+    def split(a):
+        return jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])]).reshape((steps, chunk) + a.shape[1:])
+
+    pieces = (split(x), split(y)) + (() if shape is None else (split(shape),))
+    return jax.lax.map(lambda xs: function(xs[0], xs[1], None if shape is None else xs[2]), pieces).reshape(-1)[:count]
 
 
 def value_radiance(scene: Scene, camera, x, y, receiver_st, homography, mapping: str, kind: str, order: int,
-                   width_px):
+                   width_px, footprint_shape=None):
     """Radiance [W/(m^2 sr)] each value at (x, y) [px] sees in one pose, (N,), before any PSF.
 
     Args:
@@ -308,6 +319,8 @@ def value_radiance(scene: Scene, camera, x, y, receiver_st, homography, mapping:
             homography (3, 3); else unused.
         mapping: "camera" or "fiducials"; kind: "footprint" or "center"; order: Gauss-Legendre
             nodes per axis; width_px: the footprint's width [px] (may be traced).
+        footprint_shape: None, or the footprints' shapes (N, 2, 2) in the ideal image (a lens
+            distortion: :func:`render.measurement.footprint_radiance`); x, y are then ideal centres.
     """
     if kind == "center":
         if mapping == "camera":
@@ -315,7 +328,8 @@ def value_radiance(scene: Scene, camera, x, y, receiver_st, homography, mapping:
         receiver = scene.receiver
         points = receiver.origin + receiver_st[:, :1] * receiver.u_axis + receiver_st[:, 1:] * receiver.v_axis
         return radiance(scene, points)
-    return footprint_radiance(scene, camera, x, y, width_px, order, None if mapping == "camera" else homography)[0]
+    return footprint_radiance(scene, camera, x, y, width_px, order, None if mapping == "camera" else homography,
+                              footprint_shape)[0]
 
 
 def seen_radiance(scene: Scene, camera, data: Observations, pose: int, mapping: str,
@@ -330,17 +344,18 @@ def seen_radiance(scene: Scene, camera, data: Observations, pose: int, mapping: 
     st = data.receiver_st[pose] if mapping == "fiducials" and measurement.kind == "center" else None
     homography = data.homographies[pose] if mapping == "fiducials" and measurement.kind == "footprint" else None
 
-    def values(x, y, st=st):
+    def values(x, y, shape=None, st=st):
         return value_radiance(scene, camera, x, y, st, homography, mapping, measurement.kind, measurement.order,
-                              measurement.width_px)
+                              measurement.width_px, shape)
 
     if measurement.kind == "center":
         return values(data.x, data.y)
     if measurement.psf_sigma_px == 0.0:
-        return _chunked(values, data.x, data.y, measurement.chunk)
+        return _chunked(values, data.x, data.y, measurement.chunk, data.footprint_shape)
     margin = psf_radius_px(measurement.psf_sigma_px)
     ny, nx = measurement.grid
-    image = _chunked(values, data.psf_x, data.psf_y, measurement.chunk).reshape(ny + 2 * margin, nx + 2 * margin)
+    image = _chunked(values, data.psf_x, data.psf_y, measurement.chunk, data.psf_footprint_shape).reshape(
+        ny + 2 * margin, nx + 2 * margin)
     return psf.gaussian_psf(image, measurement.psf_sigma_px, margin).reshape(-1)
 
 

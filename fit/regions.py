@@ -30,8 +30,8 @@ def _irradiance_pair(scene, points):
 def _points(capture, scene, pose):
     receiver = scene.receiver
     if capture.homographies is None:
-        _, points, hits = pixel_to_receiver(capture.camera, receiver, jnp.asarray(capture.x_px),
-                                            jnp.asarray(capture.y_px))
+        x, y, _ = capture.ideal_values()
+        _, points, hits = pixel_to_receiver(capture.camera, receiver, jnp.asarray(x), jnp.asarray(y))
         points = jnp.where(hits[..., None], points, receiver.origin)
         origin = jnp.broadcast_to(capture.camera.position, points.shape)
         seen = np.asarray(hits & visible(scene.occluders, origin, points))

@@ -41,6 +41,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
@@ -153,3 +154,65 @@ def ideal_footprints(d: LensDistortion, x, y) -> tuple[Array, Array, Array]:
     shape = jnp.stack([jnp.stack([e / det, -b / det * fx / fy], axis=-1),
                        jnp.stack([-c / det * fy / fx, a / det], axis=-1)], axis=-2)
     return xi, yi, shape
+
+
+# ---------------------------------------------------------------- checks (NumPy, float64)
+
+COEFFICIENT_NAMES = ("k1", "k2", "p1", "p2", "k3")  # OpenCV's order
+ROUND_TRIP_PX = 1e-9  # px: undistort must return the frame's corners this closely
+RADIAL_SAMPLES = 4096  # radii in [0, r_corner] where d(r_d)/d(r) > 0 is checked
+
+
+def _numpy_lens(coefficients) -> LensDistortion:
+    """Normalised (f = 1, c = 0) float64 NumPy distortion of coefficients (k1, k2, p1, p2, k3)."""
+    k1, k2, p1, p2, k3 = (float(c) for c in coefficients)
+    return LensDistortion(focal_px=np.ones(2), principal_point_px=np.zeros(2), radial=np.array([k1, k2, k3]),
+                          tangential=np.array([p1, p2]))
+
+
+def _undistort_normalised(lens: LensDistortion, xy: np.ndarray) -> np.ndarray:
+    """:func:`undistort`'s Newton steps on normalised coordinates (N, 2), in float64 NumPy
+    (independent of jax_enable_x64); a diverging step gives inf or NaN."""
+    u, v = xy[:, 0].copy(), xy[:, 1].copy()
+    with np.errstate(all="ignore"):
+        for _ in range(UNDISTORT_STEPS):
+            du, dv = _normalised_distortion(lens, u, v)
+            a, b, c, e = _normalised_jacobian(lens, u, v)
+            ru, rv = du - xy[:, 0], dv - xy[:, 1]
+            det = a * e - b * c
+            u, v = u - (e * ru - b * rv) / det, v - (a * rv - c * ru) / det
+    return np.stack([u, v], axis=-1)
+
+
+def invertibility_problem(coefficients, focal_px, resolution) -> str | None:
+    """Why coefficients (k1, k2, p1, p2, k3) do not give an invertible map over a frame, or None.
+
+    The frame's outer corners (the sensor's (+-nx/2, +-ny/2) px from the image centre) must come
+    back from :func:`undistort` to ROUND_TRIP_PX, with d(sensor)/d(ideal) of positive determinant
+    there, and the radial map r_d = r (1 + k1 r^2 + k2 r^4 + k3 r^6) must increase on [0, r_corner],
+    r_corner the largest ideal normalised radius of those corners (a lens whose image folds back
+    has no inverse). ``focal_px``: (fx, fy) [px]; ``resolution``: (nx, ny) [px].
+    """
+    lens = _numpy_lens(coefficients)
+    k1, k2, _, _, k3 = (float(c) for c in coefficients)
+    fx, fy = (float(f) for f in focal_px)
+    nx, ny = resolution
+    sensor = np.array([[-nx / fx, -ny / fy], [nx / fx, -ny / fy], [nx / fx, ny / fy], [-nx / fx, ny / fy]]) / 2.0
+    ideal = _undistort_normalised(lens, sensor)
+    with np.errstate(all="ignore"):
+        returned = np.stack(_normalised_distortion(lens, ideal[:, 0], ideal[:, 1]), axis=-1)
+    error = (float(np.max(np.abs((returned - sensor) * np.array([fx, fy]))))
+             if np.all(np.isfinite(returned)) else float("inf"))
+    if not error <= ROUND_TRIP_PX:
+        return f"undistort misses the frame's corners by {error:.3g} px (> {ROUND_TRIP_PX:g} px)"
+    a, b, c, e = _normalised_jacobian(lens, ideal[:, 0], ideal[:, 1])
+    if not np.all(a * e - b * c > 0.0):
+        return "the map folds over (det d(sensor)/d(ideal) <= 0) at a frame corner"
+    radius = float(np.max(np.hypot(ideal[:, 0], ideal[:, 1])))
+    r = np.linspace(0.0, radius, RADIAL_SAMPLES)
+    slope = 1.0 + r**2 * (3.0 * k1 + r**2 * (5.0 * k2 + 7.0 * k3 * r**2))  # d(r_d)/d(r)
+    if not np.all(slope > 0.0):
+        where = float(r[np.argmax(~(slope > 0.0))])
+        return (f"it is not monotonic over the frame: d(r_d)/d(r) <= 0 at the normalised radius {where:.4g}, "
+                f"inside the ideal radius {radius:.4g} of the frame corners")
+    return None

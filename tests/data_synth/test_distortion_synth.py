@@ -89,7 +89,7 @@ def distorted():
     ({"k4": 0.1}, "plan.camera.distortion: unknown key \"k4\""),
     ([0.1], "plan.camera.distortion must be"),
     ({"k1": -2.0}, "plan.camera.distortion must be invertible over the frame"),
-    ({"k1": -3.0, "k2": 3.969}, "plan.camera.distortion must be monotonic over the frame"),
+    ({"k1": -3.0, "k2": 3.969}, "plan.camera.distortion must be invertible over the frame: it is not monotonic"),
 ])
 def test_bad_distortion_is_a_one_line_plan_error(distortion, message):
     with pytest.raises(PlanError) as error:
