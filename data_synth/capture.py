@@ -41,7 +41,7 @@ from data_synth.tiff import write_linear_tiff
 from render import raytrace
 from render.bayer import cfa_channels
 from render.camera import PinholeCamera, look_at, pixel_centers, pixel_to_receiver, project
-from render.distortion import LensDistortion, distort, lens_distortion, undistort
+from render.distortion import LensDistortion, distort, ideal_footprints, lens_distortion, undistort
 from render.measurement import pixel_radiance, radial_flat_field, relative_illumination
 from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, receiver_points, rect_vertices
 from render.sensor import Sensor, mean_electrons, simulate_raw
@@ -379,13 +379,18 @@ def illumination_map(setup: Setup) -> tuple[np.ndarray, np.ndarray | None]:
     """(relative illumination a, flat-field map F or None) of every pixel, shape (ny, nx).
 
     Both belong to the pixel's ideal ray: with distortion they are evaluated at the undistorted
-    coordinates of the pixel centres."""
+    coordinates of the pixel centres, and the cos^4 falloff takes the footprint's area ratio
+    det(d ideal / d sensor) (:func:`render.measurement.relative_illumination`)."""
     camera = setup.camera
-    x, y = ideal_pixels(setup.distortion, *pixel_centers(camera))
+    if setup.distortion is None:
+        (x, y), shape = pixel_centers(camera), None
+    else:  # the pixel collects the flux of its footprint in the ideal image (render.measurement.relative_illumination)
+        x, y, shape = ideal_footprints(setup.distortion, *pixel_centers(camera))
     falloff = setup.plan.sensor.flat_field_falloff
     flat = np.asarray(radial_flat_field(camera, x, y, falloff)) if falloff > 0.0 else None
     cos4 = setup.plan.sensor.relative_illumination == "cos4"
-    a = relative_illumination(camera, x, y, cos4=cos4, flat_field=None if flat is None else jnp.asarray(flat))
+    a = relative_illumination(camera, x, y, cos4=cos4, flat_field=None if flat is None else jnp.asarray(flat),
+                              footprint_shape=shape)
     return np.asarray(a), flat
 
 

@@ -11,8 +11,10 @@ it out as a photographer's folder:
                                        (make and model, exposure as a rational, ISO, f-number,
                                        focal length, focal-plane resolution, date and time)
     DIR/photos/DSC_0101.dng ...       lens-capped dark frames
+    DIR/photos/CAL_0001.dng ...       the printed calibration board from six tilted views, through
+                                       the same lens (its barrel distortion, plan camera.distortion)
     DIR/SETUP.json                     what a tape measure gives (formats/setup_file.py): no
-                                       pixel positions, no gain, no responsivity
+                                       pixel positions, no gain, no responsivity, no distortion
     DIR/truth.json                     every true value, for comparisons only
 
 The frames are those of ``shadowfit synth``; only their container is rewritten with the
@@ -43,6 +45,10 @@ LENS_MODEL = "shadowfit synthetic 0.75 mm"
 FIRST_SHOT = datetime.datetime(2026, 12, 20, 14, 30, 0)  # camera-local time of the first frame
 SECONDS_BETWEEN_SHOTS = 7
 SERIES_LABEL = {"base": "base", "light_distance": "light_distance"}
+# The calibration board for a 256 x 192 px camera: 4 x 3 markers of 0.07 m (cells of 3 to 5 px in the
+# views; data_synth.calibration_photos' default 0.04 m board is for full-size sensors).
+BOARD = {"columns": 4, "rows": 3, "side_m": 0.07, "pitch_m": 0.1}
+LENS_MODEL_FIT = "radial2"
 
 
 def example_inputs() -> tuple[dict, dict]:
@@ -76,7 +82,16 @@ def write_photo_example(directory, seed: int = 0, force: bool = False) -> Path:
             _rewrite(capture_dir / frame["file"], photos / name, setup, frame["exposure_time_s"], plan_data, shot)
             dark_names.append(name)
             shot += 1
+        from data_synth.calibration_photos import calibration_board_layout, write_calibration_photos  # it uses this module's EXIF
+
+        board = calibration_board_layout(**BOARD)
+        calibration = write_calibration_photos(staging / "calibration", setup.plan, board, seed=seed)
+        for name in calibration.files:
+            (staging / "calibration" / name).rename(photos / name)
+        shutil.rmtree(staging / "calibration")
         setup_doc = _setup_document(scene_data, plan_data, capture, names, dark_names)
+        setup_doc["lens"] = {"calibration_photos": list(calibration.files), "board": board.to_dict(),
+                             "model": LENS_MODEL_FIT}
         (staging / "SETUP.json").write_text(json.dumps(setup_doc, indent=2) + "\n", encoding="utf-8")
         (staging / "truth.json").write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")
         shutil.rmtree(capture_dir)

@@ -34,6 +34,7 @@ from render.sensor import Sensor
 from fit import camera_units as camera_units_
 from fit import dark as dark_signal
 from fit import lens
+from fit import lens_uncertainty
 from formats.scene_file import scene_from_dict
 
 FORMAT_VERSION = 1
@@ -115,6 +116,9 @@ class Capture:
             :class:`render.distortion.LensDistortion` (NumPy float64), or None: a value at sensor
             coordinates (x_px, y_px) sees the ideal camera's ray through their undistortion
             (:meth:`ideal_values`); the homographies map ideal pixels to the receiver.
+        distortion_covariance: capture.json's ``camera.distortion_covariance`` as (names,
+            covariance (K, K)), the lens calibration's uncertainty the fit carries into its
+            errors (:mod:`fit.lens_uncertainty`); None: the coefficients are taken as exact.
     """
 
     directory: Path
@@ -144,6 +148,7 @@ class Capture:
     camera_units: camera_units_.ChannelBalance | None = None
     excluded: np.ndarray | None = None
     distortion: object = None
+    distortion_covariance: tuple | None = None
 
     def ideal_values(self, x=None, y=None):
         """(x_i, y_i, shape) of the values (or of sensor coordinates x, y [px]) in the ideal image:
@@ -273,7 +278,9 @@ def load_capture(directory, binning: int = 1) -> Capture:
     camera = _camera(camera_doc, mapping, (nx, ny))
     try:
         distortion = lens.from_document(camera_doc.get("distortion"), camera)
-    except lens.LensError as error:
+        distortion_covariance = lens_uncertainty.covariance_from_document(camera_doc.get("distortion_covariance"),
+                                                                          camera_doc.get("distortion"))
+    except (lens.LensError, lens_uncertainty.LensCovarianceError) as error:
         raise CaptureError(f"{CAPTURE_FILE}: {error}") from None
     offset_hot = dark_signal.intercept_hot(signal, exposure_s, pose, clipped, sensor) | dark_hot
     neighbour_hot = dark_signal.neighbour_hot(signal, exposure_s, clipped, sensor, prnu)
@@ -302,7 +309,7 @@ def load_capture(directory, binning: int = 1) -> Capture:
         dark_exposure_s=() if dark is None else dark.exposure_s,
         suspect=neighbour_hot & ~offset_hot, camera_units=balance,
         excluded=_excluded(document, pose, (ny, nx), homographies, camera, distortion),
-        distortion=distortion,
+        distortion=distortion, distortion_covariance=distortion_covariance,
     )
     return capture if binning == 1 else binned(capture, binning)
 
@@ -730,9 +737,26 @@ def _not_covered(exposure_s, dark) -> str:
             f"{dark_signal.DARK_EXTRAPOLATION:g} x the longest)")
 
 
+def relative_illumination_of(capture: Capture):
+    """callable(distortion) -> the cos^4 relative illumination (ny, nx) [1] at the values' centres
+    through a lens of that distortion (with its footprints' area ratio; :func:`_illumination`
+    without the flat field, which does not depend on the lens); ones where capture.json's
+    ``optics.relative_illumination`` is not "cos4"."""
+    cos4 = capture.document["optics"].get("relative_illumination", "none") == "cos4"
+
+    def at(distortion) -> np.ndarray:
+        if not cos4:
+            return np.ones(capture.x_px.shape)
+        x, y, shape = lens.ideal_footprints(distortion, capture.x_px, capture.y_px)
+        return np.asarray(relative_illumination(capture.camera, jnp.asarray(x), jnp.asarray(y), cos4=True,
+                                                footprint_shape=None if shape is None else jnp.asarray(shape)))
+
+    return at
+
+
 def _illumination(directory, document, camera, distortion=None) -> np.ndarray:
     """Relative illumination a [1] of every pixel: cos^4 (from the intrinsics, of the pixel's ideal
-    ray) times the flat field."""
+    ray, times its footprint's area ratio with a lens distortion) times the flat field."""
     optics = document["optics"]
     x, y = pixel_centers(camera)
     flat = None
@@ -744,6 +768,7 @@ def _illumination(directory, document, camera, distortion=None) -> np.ndarray:
         if flat.shape != x.shape:
             raise CaptureError(f"{CAPTURE_FILE}: optics.flat_field has shape {flat.shape}, the frames {x.shape}")
     cos4 = optics.get("relative_illumination", "none") == "cos4"
-    x, y, _ = lens.ideal_footprints(distortion, np.asarray(x), np.asarray(y))
+    x, y, shape = lens.ideal_footprints(distortion, np.asarray(x), np.asarray(y))
     return np.asarray(relative_illumination(camera, jnp.asarray(x), jnp.asarray(y), cos4=cos4,
+                                            footprint_shape=None if shape is None else jnp.asarray(shape),
                                             flat_field=None if flat is None else jnp.asarray(flat)))

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-from fit import evaluate, goodness, mapping_uncertainty, model, outliers
+from fit import evaluate, goodness, lens_uncertainty, mapping_uncertainty, model, outliers
 from fit.binning import straddling_blocks
 from fit.capture_file import PLACEHOLDER, SATURATION_MARGIN_DN, Capture, binned  # noqa: F401  (PLACEHOLDER: public here too)
 from fit.identify import diagnose
@@ -525,6 +525,9 @@ def _fit(capture: Capture, free, solver, start=None, max_iterations=MAX_ITERATIO
     if capture.pixel_mapping == "fiducials" and isinstance(problem, evaluate.PoseByPose) \
             and measured_by.kind == "footprint" and np.all(np.isfinite(result.covariance_theta)):
         result = with_mapping_uncertainty(result, capture, problem)
+    if capture.distortion_covariance is not None and isinstance(problem, evaluate.PoseByPose) \
+            and measured_by.kind == "footprint" and np.all(np.isfinite(result.covariance_theta)):
+        result = with_lens_uncertainty(result, capture, problem)
     timings["covariance"] = time.perf_counter() - clock
     return result
 
@@ -532,7 +535,7 @@ def _fit(capture: Capture, free, solver, start=None, max_iterations=MAX_ITERATIO
 def with_mapping_uncertainty(result: FitResult, capture: Capture, problem) -> FitResult:
     """The result with the fiducial homographies' uncertainty added to its covariance
     (:mod:`fit.mapping_uncertainty`); ``data["fiducial_mapping"]`` gets the error budget."""
-    fits = mapping_uncertainty.pose_homography_fits(capture.document)
+    fits = mapping_uncertainty.pose_homography_fits(capture.document, capture.distortion)
     if not any(np.any(f.covariance) for f in fits):
         return result
     share, poses = mapping_uncertainty.mapping_covariance(problem, result.theta, np.asarray(capture.homographies),
@@ -549,6 +552,27 @@ def with_mapping_uncertainty(result: FitResult, capture: Capture, problem) -> Fi
     data = dict(result.data or {})
     data["fiducial_mapping"] = {"standard_errors_statistical": statistical, "standard_errors_mapping": mapping,
                                 "poses": poses}
+    return dataclasses.replace(result, covariance_theta=covariance, standard_errors=errors,
+                               correlation=covariance / np.outer(sigma, sigma), data=data)
+
+
+def with_lens_uncertainty(result: FitResult, capture: Capture, problem) -> FitResult:
+    """The result with the lens calibration's uncertainty (capture.json ``camera.distortion_covariance``)
+    added to its covariance (:mod:`fit.lens_uncertainty`); ``data["lens_distortion"]`` gets the
+    error budget: each parameter's standard error before it and the lens's share."""
+    share, report = lens_uncertainty.lens_covariance(problem, result.theta, capture)
+    before = result.covariance_theta
+    covariance = before + share
+    sigma = np.sqrt(np.diag(covariance))
+    without, lens_part, errors = {}, {}, {}
+    for name in result.layout.names:
+        sl = result.layout.slices[name]
+        jacobian = model.natural_jacobian(name, result.theta[sl])
+        errors[name] = jacobian * sigma[sl]
+        without[name] = (jacobian * np.sqrt(np.diag(before))[sl]).tolist()
+        lens_part[name] = (jacobian * np.sqrt(np.diag(share))[sl]).tolist()
+    data = dict(result.data or {})
+    data["lens_distortion"] = {"standard_errors_without_lens": without, "standard_errors_lens": lens_part, **report}
     return dataclasses.replace(result, covariance_theta=covariance, standard_errors=errors,
                                correlation=covariance / np.outer(sigma, sigma), data=data)
 

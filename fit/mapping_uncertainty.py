@@ -78,12 +78,16 @@ def homography_fit(receiver_st_m, pixel_xy) -> HomographyFit:
     return HomographyFit(np.append(h, 1.0).reshape(3, 3), covariance, rms, n)
 
 
-def pose_homography_fits(document) -> list[HomographyFit]:
-    """Every pose's :class:`HomographyFit` from capture.json's ``poses[p].fiducials``."""
+def pose_homography_fits(document, distortion=None) -> list[HomographyFit]:
+    """Every pose's :class:`HomographyFit` from capture.json's ``poses[p].fiducials``; with a lens
+    ``distortion`` (:mod:`fit.lens`) of their undistorted pixels, as the loader fits them."""
+    from fit import lens
+
     out = []
     for pose in document["poses"]:
         fiducials = pose.get("fiducials") or []
-        out.append(homography_fit([f["receiver_st_m"] for f in fiducials], [f["pixel_xy"] for f in fiducials]))
+        out.append(homography_fit([f["receiver_st_m"] for f in fiducials],
+                                  lens.undistort_pixels(distortion, [f["pixel_xy"] for f in fiducials])))
     return out
 
 

@@ -11,6 +11,10 @@ One JSON object (format_version 1, kind "shadowfit.setup"):
 * ``sensor`` (optional): ``gain_e_per_dn``, ``read_noise_e`` (else a photon-transfer estimate from
   the frames), ``responsivity`` (else null: camera units), ``prnu_rms``.
 * ``optics`` (optional): ``relative_illumination`` ("cos4" or "none"), ``psf_sigma_px``.
+* ``lens`` (optional): the lens's distortion, either calibrated from ``calibration_photos`` of a
+  printed marker ``board`` (a marker layout, docs/markers.md) with ``model`` (fit/lens_calibration.py:
+  "radial2" by default), or given as ``distortion`` {k1, k2, p1, p2, k3} (OpenCV's coefficients
+  from an earlier calibration of the same lens, focal length and focus).
 * ``poses``: the photographed poses in order, each with ``photos`` (file names), optional
   ``exposures_s`` (what the photographer set: checked against each file), ``series``/``value``
   (e.g. "light_distance", 0.5) and ``light``/``receiver`` (fields that differ from ``scene``).
@@ -42,6 +46,8 @@ SHAPE_FIELDS = {"rect": ("radiance", "size"), "disk": ("radiance", "radius"), "p
                 "point": ("intensity",)}
 PLACEHOLDERS = {"radiance": 1.0, "intensity": 1.0, "albedo": 0.5, "size": [1.0, 1.0], "radius": 1.0}
 RELATIVE_ILLUMINATIONS = ("cos4", "none")
+LENS_MODELS = ("none", "radial1", "radial2", "radial3", "radial2_tangential")  # fit/lens_calibration.py's MODELS
+DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")  # OpenCV's order
 
 
 class SetupError(ValueError):
@@ -74,6 +80,7 @@ class Setup:
     poses: tuple[PoseSetup, ...]
     dark_photos: tuple[str, ...]
     document: dict
+    lens: dict = dataclasses.field(default_factory=dict)
 
 
 def load_setup(path) -> Setup:
@@ -102,7 +109,7 @@ def _setup_from_dict(data) -> Setup:
 
     object_keys(data, "setup", required=("scene", "markers", "poses"),
                 optional=("format_version", "kind", "description", "unknown", "camera", "sensor", "optics",
-                          "dark_photos"))
+                          "dark_photos", "lens"))
     if data.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
         raise SetupError(f"setup.format_version must be {FORMAT_VERSION}, got {show(data['format_version'])}")
     if data.get("kind", KIND) != KIND:
@@ -162,9 +169,49 @@ def _setup_from_dict(data) -> Setup:
     list_of(dark, "setup.dark_photos")
     for k, name in enumerate(dark):
         _photo_name(name, f"setup.dark_photos[{k}]", seen)
+    lens = _lens(data.get("lens", {}), seen)
     return Setup(description=str(data.get("description", "")), scene=_nulled(scene, unknown), unknown=unknown,
                  markers=copy.deepcopy(data["markers"]), camera=dict(camera), sensor=dict(sensor),
-                 optics=dict(optics), poses=tuple(poses), dark_photos=tuple(dark), document=copy.deepcopy(data))
+                 optics=dict(optics), poses=tuple(poses), dark_photos=tuple(dark), document=copy.deepcopy(data),
+                 lens=lens)
+
+
+def _lens(lens, seen) -> dict:
+    """The checked ``lens`` section: {} (no distortion modelled), {"calibration_photos", "board",
+    "model"} or {"distortion"}."""
+    from formats.marker_layout import layout_from_dict
+
+    path = "setup.lens"
+    object_keys(lens, path, required=(), optional=("calibration_photos", "board", "model", "distortion"))
+    if not lens:
+        return {}
+    if "distortion" in lens:
+        if any(key in lens for key in ("calibration_photos", "board", "model")):
+            raise SetupError(f"{path}: give either distortion (known coefficients) or calibration_photos with a "
+                             f"board (a calibration), not both")
+        distortion = lens["distortion"]
+        object_keys(distortion, f"{path}.distortion", required=(), optional=DISTORTION_KEYS)
+        for key, value in distortion.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise SetupError(f"{path}.distortion.{key} must be a finite number [1], got {show(value)}")
+        return {"distortion": {key: float(distortion.get(key, 0.0)) for key in DISTORTION_KEYS}}
+    for key in ("calibration_photos", "board"):
+        if key not in lens:
+            raise SetupError(f"{path}.{key} is required for a lens calibration (or give {path}.distortion)")
+    photos = lens["calibration_photos"]
+    list_of(photos, f"{path}.calibration_photos")
+    if not photos:
+        raise SetupError(f"{path}.calibration_photos is empty: a calibration needs at least one photo of the board")
+    for k, name in enumerate(photos):
+        _photo_name(name, f"{path}.calibration_photos[{k}]", seen)
+    try:
+        layout_from_dict(lens["board"], f"{path}.board")
+    except ValueError as error:
+        raise SetupError(str(error)) from None
+    model = lens.get("model", "radial2")
+    if model not in LENS_MODELS:
+        raise SetupError(f"{path}.model must be one of {', '.join(LENS_MODELS)}, got {show(model)}")
+    return {"calibration_photos": tuple(photos), "board": copy.deepcopy(lens["board"]), "model": model}
 
 
 def _pose(pose, p, scene, unknown, seen) -> PoseSetup:

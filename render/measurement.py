@@ -78,17 +78,28 @@ def radial_flat_field(camera: PinholeCamera, x, y, falloff) -> Array:
     return 1.0 - falloff * ((x - cx) ** 2 + (y - cy) ** 2) / corner_squared
 
 
-def relative_illumination(camera: PinholeCamera, x, y, cos4: bool = True, flat_field=None) -> Array:
+def relative_illumination(camera: PinholeCamera, x, y, cos4: bool = True, flat_field=None,
+                          footprint_shape=None) -> Array:
     """Relative illumination a = cos^4(theta) F [1] of pixels (1 on the optical axis).
 
     Args:
         camera: the camera.
-        x, y: pixel coordinates [px].
+        x, y: pixel coordinates [px] (with a distorting lens, the pixels' ideal centres).
         cos4: include the cos^4 falloff (static switch).
         flat_field: None, or a map F [1] broadcastable to x (e.g. a measured
             flat field, or :func:`radial_flat_field`).
+        footprint_shape: None, or with a distorting lens each pixel's shape
+            d(ideal)/d(sensor) (..., 2, 2) (:func:`render.distortion.ideal_footprints`).
+            With ``cos4`` the factor is then cos^4(theta) det(shape): a sensor
+            pixel collects the flux that the ideal image spreads over det(shape)
+            times its area (energy conservation: barrel distortion concentrates
+            the periphery's flux, brightening it). A measured flat field holds
+            this already; it is not applied without ``cos4``.
     """
     factor = cos4_falloff(camera, x, y) if cos4 else jnp.ones_like(jnp.asarray(x, dtype=camera.position.dtype))
+    if cos4 and footprint_shape is not None:
+        a = jnp.asarray(footprint_shape)
+        factor = factor * (a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0])
     return factor if flat_field is None else factor * flat_field
 
 

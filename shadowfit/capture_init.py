@@ -15,6 +15,10 @@ CFA pattern, levels: :mod:`formats.raw_metadata`); the rest is measured from the
   from the markers' homographies (:mod:`fit.intrinsics`, Zhang's constraints) where they
   determine it to 1 %, else from the EXIF focal length and focal-plane resolution (or
   SETUP.json's camera section); both are recorded;
+* the lens distortion (SETUP.json ``lens``): calibrated from photos of a printed marker board
+  (:func:`fit.lens_calibration.calibrate_lens`, OpenCV's calibrateCamera), whose focal length
+  in pixels is then the one used, or given as coefficients; written as ``camera.distortion``,
+  and the detected marker corners are undistorted before each pose's homography;
 * the PRNU from the frames' smooth regions (:mod:`fit.prnu`) where SETUP.json does not give it;
 * the responsivity stays null unless SETUP.json gives it: the fit then reports the emission in
   camera units (:mod:`fit.camera_units`).
@@ -37,7 +41,7 @@ import numpy as np
 
 from formats.marker_layout import corners_st
 from formats.raw_metadata import RawFileError, read_raw_mosaic
-from formats.setup_file import SERIES_UNITS, load_setup
+from formats.setup_file import DISTORTION_KEYS, SERIES_UNITS, load_setup
 from render.bayer import CFA_PATTERNS
 
 MARKERS_FOCAL_RTOL = 0.01  # [1]: the markers' focal length is used where its standard error is below this share
@@ -73,7 +77,8 @@ def init_capture(photos, setup_path, output, force: bool = False, say=None) -> d
         raise InitError(f"-o/--output {output} exists (give --force to replace it)")
     setup = load_setup(setup_path)
     by_name = _photos_by_name(photos)
-    wanted = [name for pose in setup.poses for name in pose.photos] + list(setup.dark_photos)
+    wanted = ([name for pose in setup.poses for name in pose.photos] + list(setup.dark_photos)
+              + list(setup.lens.get("calibration_photos", ())))
     for name in wanted:
         if name not in by_name:
             raise InitError(f"{setup_path}: photo {name} is not among the {len(by_name)} photos given")
@@ -103,28 +108,36 @@ def init_capture(photos, setup_path, output, force: bool = False, say=None) -> d
     white = float(first.white_level_dn)
     camera, intrinsics = _intrinsics(setup, first, setup_path)
     psf = float(setup.optics.get("psf_sigma_px", 0.0))
-    poses_doc, marker_report = [], []
+    calibration, coefficients = None, setup.lens.get("distortion")
+    if "calibration_photos" in setup.lens:
+        calibration = _calibrate_lens(setup, by_name, first, camera, psf, say)
+        camera, intrinsics = _calibrated_intrinsics(camera, intrinsics, calibration, first)
+        coefficients = dict(zip(DISTORTION_KEYS, calibration.coefficients))
     from fit.markers import as_layout, pose_markers  # OpenCV only here
 
     layout = as_layout(setup.markers)
+    detected = []
     for pose in setup.poses:
         members = [f for f in frames if f[0] == pose.index]
         label = ", ".join(f"{by_name[f[1]]}" for f in members)
-        fit, detections = pose_markers([f[2] for f in members], [f[3].exposure_time_s for f in members], black,
-                                       white, first.cfa_pattern, layout, label, psf_sigma_px=psf)
-        by_id = {d.id: d for d in detections}
-        st_of = dict(zip(layout.ids, corners_st(layout)))
-        fiducials = [{"receiver_st_m": [float(v) for v in st_of[i][c]],
-                      "pixel_xy": [float(v) for v in by_id[i].corners_px[c]], "marker": int(i), "corner": c}
-                     for i in fit.ids for c in range(4)]
-        poses_doc.append({"index": pose.index, "series": pose.series, "value": pose.value,
-                          "unit": SERIES_UNITS[pose.series], "scene": pose.scene, "fiducials": fiducials})
-        marker_report.append({"pose": pose.index, "markers_used": list(fit.ids), "missing": list(fit.missing_ids),
-                              "rejected": list(fit.rejected_ids), "reprojection_rms_px": fit.rms_px,
-                              "reprojection_max_px": fit.max_px})
-        say(f"pose {pose.index}: {len(fit.ids)} of {len(layout.ids)} markers, reprojection rms {fit.rms_px:.3f} px, "
-            f"max {fit.max_px:.3f} px")
-    camera, intrinsics = _markers_focal(camera, intrinsics, poses_doc, first, say)
+        _, detections = pose_markers([f[2] for f in members], [f[3].exposure_time_s for f in members], black,
+                                     white, first.cfa_pattern, layout, label, psf_sigma_px=psf)
+        detected.append((pose, label, detections))
+    # Known coefficients are normalised by the focal length, which the markers may refine: a second pass.
+    passes = 2 if coefficients is not None and calibration is None else 1
+    for step in range(passes):
+        distortion = _distortion(camera, coefficients, (first.width_px, first.height_px))
+        poses_doc, marker_report = _pose_fiducials(detected, layout, distortion, say if step == passes - 1 else None)
+        camera, intrinsics = _markers_focal(camera, intrinsics, poses_doc, first, say, distortion,
+                                            keep_focal=calibration is not None)
+    if coefficients is not None and any(coefficients.values()):
+        camera = {**camera, "distortion": dict(coefficients)}
+        if calibration is not None:  # its uncertainty, which the fit carries into its errors (fit/lens_uncertainty.py)
+            names = [n for n in calibration.free_parameters if n in DISTORTION_KEYS]
+            index = [calibration.free_parameters.index(n) for n in names]
+            if names:
+                camera["distortion_covariance"] = {
+                    "coefficients": names, "covariance": np.asarray(calibration.covariance)[np.ix_(index, index)].tolist()}
     gain, read_noise, noise_source = _noise(setup, frames, white, black)
     if noise_source != "setup":
         say(f"photon transfer: {noise_source.summary()}")
@@ -148,6 +161,7 @@ def init_capture(photos, setup_path, output, force: bool = False, say=None) -> d
         "capture_init": {
             "camera": {"make": first.make, "model": first.model, "lens": first.lens_model},
             "intrinsics": intrinsics, "markers": marker_report,
+            "lens": _lens_record(setup, calibration),
             "noise": ({"source": "setup"} if noise_source == "setup"
                       else {"source": "photon_transfer", **noise_source.as_dict()}),
             "responsivity": "setup" if setup.sensor.get("responsivity") is not None else "null: camera units",
@@ -220,14 +234,115 @@ def _intrinsics(setup, meta, setup_path) -> tuple[dict | None, dict]:
                            "pixels to the receiver"}
 
 
-def _markers_focal(camera, intrinsics, poses_doc, meta, say):
+def _calibrate_lens(setup, by_name, first, camera, psf, say):
+    """The :class:`fit.lens_calibration.LensCalibration` from SETUP.json's lens.calibration_photos."""
+    from fit.lens_calibration import LensCalibrationError, board_views, calibrate_lens
+
+    photos = setup.lens["calibration_photos"]
+    frames = []
+    for name in photos:
+        mosaic, meta = read_raw_mosaic(by_name[name])
+        _consistent(meta, first, by_name[name])
+        frames.append((mosaic, float(np.mean(meta.black_level_dn)), float(meta.white_level_dn), meta.cfa_pattern,
+                       str(by_name[name])))
+    nx, ny = first.width_px, first.height_px
+    guess = None if camera is None else camera["focal_length_m"] * nx / camera["sensor_size_m"][0]
+    try:
+        views = board_views(frames, setup.lens["board"], psf_sigma_px=psf)
+        calibration = calibrate_lens(views.views, (nx, ny), model=setup.lens["model"], initial_focal_px=guess)
+    except LensCalibrationError as error:
+        raise InitError(f"setup.lens: {error}") from None
+    for label, reason in views.dropped:
+        say(f"lens calibration: {label} left out: {reason}")
+    errors = dict(zip(DISTORTION_KEYS, calibration.coefficient_standard_errors))
+    shown = ", ".join(f"{key} = {value:.4g} +- {errors[key]:.2g}" for key, value in
+                      zip(DISTORTION_KEYS, calibration.coefficients) if errors[key] > 0)
+    say(f"lens calibration ({calibration.model}, {calibration.views} photos, {calibration.points} corners): "
+        f"f = {calibration.focal_px[0]:.5g} +- {calibration.focal_standard_error_px[0]:.2g} px"
+        f"{', ' + shown if shown else ''}; reprojection rms {calibration.rms_px:.3f} px")
+    return calibration
+
+
+def _calibrated_intrinsics(camera, intrinsics, calibration, meta):
+    """The camera section with the calibration's focal length [px] (square pixels), and its record."""
+    nx, ny = meta.width_px, meta.height_px
+    fx = float(calibration.focal_px[0])
+    if camera is None:  # no EXIF intrinsics: a nominal pitch; only f / pitch matters
+        camera = {"model": "pinhole", "pixel_mapping": "fiducials", "position_m": None, "look_at_m": None, "up": None,
+                  "focal_length_m": fx * NOMINAL_PITCH_M, "sensor_size_m": [nx * NOMINAL_PITCH_M, ny * NOMINAL_PITCH_M],
+                  "resolution_px": [nx, ny]}
+        intrinsics.update(sensor_size_source="nominal 1 um pitch (only f / pitch is used)")
+    else:
+        width = camera["sensor_size_m"][0]
+        camera = {**camera, "focal_length_m": fx * width / nx, "sensor_size_m": [width, width * ny / nx]}
+    intrinsics.update(focal_length_source=f"lens calibration ({calibration.views} photos of the board)",
+                      fx_px=fx, calibration_focal_px={"value": fx,
+                                                       "standard_error": float(calibration.focal_standard_error_px[0])})
+    return camera, intrinsics
+
+
+def _distortion(camera, coefficients, resolution):
+    """The :class:`render.distortion.LensDistortion` of the coefficients on the camera section's
+    intrinsics (None without coefficients or without intrinsics yet)."""
+    if coefficients is None or camera is None:
+        return None
+    from fit import lens
+    from render.camera import look_at
+
+    pinhole = look_at([0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], camera["focal_length_m"],
+                      camera["sensor_size_m"], resolution)
+    try:
+        return lens.from_document(coefficients, pinhole, "setup.lens.distortion")
+    except lens.LensError as error:
+        raise InitError(str(error)) from None
+
+
+def _pose_fiducials(detected, layout, distortion, say):
+    """(poses_doc, marker_report): each pose's fiducials (the detected corners, sensor pixels) and its
+    marker homography's report, fitted on the undistorted corners."""
+    from fit.markers import marker_homography
+
+    poses_doc, marker_report = [], []
+    st_of = dict(zip(layout.ids, corners_st(layout)))
+    for pose, label, detections in detected:
+        fit = marker_homography(detections, layout, label, distortion)
+        by_id = {d.id: d for d in detections}
+        fiducials = [{"receiver_st_m": [float(v) for v in st_of[i][c]],
+                      "pixel_xy": [float(v) for v in by_id[i].corners_px[c]], "marker": int(i), "corner": c}
+                     for i in fit.ids for c in range(4)]
+        poses_doc.append({"index": pose.index, "series": pose.series, "value": pose.value,
+                          "unit": SERIES_UNITS[pose.series], "scene": pose.scene, "fiducials": fiducials})
+        marker_report.append({"pose": pose.index, "markers_used": list(fit.ids), "missing": list(fit.missing_ids),
+                              "rejected": list(fit.rejected_ids), "reprojection_rms_px": fit.rms_px,
+                              "reprojection_max_px": fit.max_px})
+        if say is not None:
+            say(f"pose {pose.index}: {len(fit.ids)} of {len(layout.ids)} markers, reprojection rms {fit.rms_px:.3f} px, "
+                f"max {fit.max_px:.3f} px")
+    return poses_doc, marker_report
+
+
+def _lens_record(setup, calibration) -> dict:
+    """capture_init.lens: where the distortion came from."""
+    if calibration is not None:
+        return {"source": "calibration_photos", "photos": list(setup.lens["calibration_photos"]),
+                "calibration": calibration.as_dict()}
+    if "distortion" in setup.lens:
+        return {"source": "setup", "distortion": setup.lens["distortion"]}
+    return {"source": "none: an ideal pinhole (no distortion modelled)"}
+
+
+def _markers_focal(camera, intrinsics, poses_doc, meta, say, distortion=None, keep_focal: bool = False):
     """The focal length [px] the markers' homographies give (:mod:`fit.intrinsics`), used where it is
-    determined to MARKERS_FOCAL_RTOL (else the EXIF's or SETUP.json's), both recorded."""
+    determined to MARKERS_FOCAL_RTOL (else the EXIF's or SETUP.json's), both recorded; with
+    ``keep_focal`` (a lens calibration's) only recorded. With a lens ``distortion`` the corners
+    are undistorted first."""
+    from fit import lens
     from fit.intrinsics import IntrinsicsError, focal_from_homographies
     from fit.mapping_uncertainty import homography_fit
 
     nx, ny = meta.width_px, meta.height_px
-    fits = [homography_fit([f["receiver_st_m"] for f in pose["fiducials"]], [f["pixel_xy"] for f in pose["fiducials"]])
+    fits = [homography_fit([f["receiver_st_m"] for f in pose["fiducials"]],
+                           lens.undistort_pixels(distortion, [f["pixel_xy"] for f in pose["fiducials"]]))
             for pose in poses_doc]
     try:
         estimate = focal_from_homographies([f.pixel_from_receiver for f in fits], ((nx - 1) / 2, (ny - 1) / 2),
@@ -239,6 +354,10 @@ def _markers_focal(camera, intrinsics, poses_doc, meta, say):
         say(f"intrinsics: {error}; keeping the {intrinsics['focal_length_source']} focal length")
         return camera, intrinsics
     intrinsics["markers_focal_px"] = {"value": estimate.focal_px, "standard_error": estimate.standard_error_px}
+    if keep_focal:
+        say(f"intrinsics: f = {intrinsics['fx_px']:.5g} px ({intrinsics['focal_length_source']}); markers "
+            f"{estimate.focal_px:.5g} +- {estimate.standard_error_px:.2g} px")
+        return camera, intrinsics
     determined = estimate.standard_error_px < MARKERS_FOCAL_RTOL * estimate.focal_px
     if camera is None and not determined:
         raise InitError(f"the markers give the focal length only to {estimate.standard_error_px:.3g} px of "

@@ -48,12 +48,24 @@ def test_capture_init_writes_a_capture_the_loader_accepts(example, initialised):
     plan = truth["plan"]["camera"]
     assert document["camera"]["focal_length_m"] == pytest.approx(plan["focal_length_m"], rel=1e-3)  # the markers'
     np.testing.assert_allclose(document["camera"]["sensor_size_m"], plan["sensor_size_m"], rtol=1e-6)
-    # the focal length in pixels measured from the markers (Zhang's constraints), used
+    # the focal length in pixels from the lens calibration (six photos of the board), used; the
+    # markers' own estimate (Zhang's constraints on the undistorted corners) agrees
     true_fx = plan["focal_length_m"] * plan["resolution"][0] / plan["sensor_size_m"][0]
-    measured = document["capture_init"]["intrinsics"]["markers_focal_px"]
+    intrinsics = document["capture_init"]["intrinsics"]
+    calibrated = intrinsics["calibration_focal_px"]
+    assert abs(calibrated["value"] - true_fx) < 3.0 * calibrated["standard_error"], (calibrated, true_fx)
+    assert intrinsics["fx_px"] == pytest.approx(calibrated["value"], rel=1e-12)
+    assert intrinsics["focal_length_source"].startswith("lens calibration")
+    measured = intrinsics["markers_focal_px"]
     assert abs(measured["value"] - true_fx) < 3.0 * measured["standard_error"] + 1e-9, (measured, true_fx)
-    assert abs(measured["value"] / true_fx - 1.0) < 1e-3
-    assert document["capture_init"]["intrinsics"]["fx_px"] == pytest.approx(measured["value"], rel=1e-12)
+    # the lens: its distortion calibrated within 3 sigma of the truth and written as camera.distortion
+    lens = document["capture_init"]["lens"]
+    assert lens["source"] == "calibration_photos" and len(lens["photos"]) == 6
+    errors = lens["calibration"]["standard_errors"]
+    for key in ("k1", "k2"):
+        true = plan["distortion"].get(key, 0.0)
+        assert abs(document["camera"]["distortion"][key] - true) < 3.0 * errors[key], (key, lens["calibration"])
+    assert lens["calibration"]["rms_px"] < 0.05
     # photon transfer: the gain within 2 % of the truth (the issue's bound)
     gain = document["sensor"]["gain_e_per_dn"]
     assert abs(gain / truth["sensor"]["gain_e_per_dn"] - 1.0) < 0.02, gain
@@ -101,13 +113,44 @@ def test_without_exif_intrinsics_the_markers_give_the_focal_length(example, tmp_
         return mosaic, dataclasses.replace(meta, focal_length_m=None, focal_plane_resolution_px_per_m=None)
 
     monkeypatch.setattr(capture_init, "read_raw_mosaic", without_focal)
+    # the lens's distortion known from an earlier calibration (SETUP.json lens.distortion), no
+    # calibration photos: the markers give the focal length (two passes: the coefficients are
+    # normalised by it)
+    plan = json.loads((example / "truth.json").read_text())["plan"]["camera"]
+    setup = json.loads((example / "SETUP.json").read_text())
+    setup["lens"] = {"distortion": plan["distortion"]}
+    (tmp_path / "SETUP.json").write_text(json.dumps(setup))
+    photos = [p for p in _photos(example) if not Path(p).name.startswith("CAL_")]
+    document = init_capture(photos, tmp_path / "SETUP.json", tmp_path / "capture")
+    true_fx = plan["focal_length_m"] * plan["resolution"][0] / plan["sensor_size_m"][0]
+    camera = document["camera"]
+    fx = camera["focal_length_m"] * camera["resolution_px"][0] / camera["sensor_size_m"][0]
+    measured = document["capture_init"]["intrinsics"]["markers_focal_px"]
+    assert abs(fx - true_fx) < 3.0 * measured["standard_error"], (fx, true_fx, measured)
+    assert document["capture_init"]["intrinsics"]["focal_length_source"].startswith("markers")
+    assert document["capture_init"]["lens"]["source"] == "setup"
+    assert camera["distortion"]["k1"] == plan["distortion"]["k1"]
+    load_capture(tmp_path / "capture")
+
+
+def test_without_exif_intrinsics_the_lens_calibration_gives_the_focal_length(example, tmp_path, monkeypatch):
+    import dataclasses
+
+    from shadowfit import capture_init
+
+    def without_focal(path):
+        mosaic, meta = read_raw_mosaic(path)
+        return mosaic, dataclasses.replace(meta, focal_length_m=None, focal_plane_resolution_px_per_m=None)
+
+    monkeypatch.setattr(capture_init, "read_raw_mosaic", without_focal)
     document = init_capture(_photos(example), example / "SETUP.json", tmp_path / "capture")
     plan = json.loads((example / "truth.json").read_text())["plan"]["camera"]
     true_fx = plan["focal_length_m"] * plan["resolution"][0] / plan["sensor_size_m"][0]
     camera = document["camera"]
     fx = camera["focal_length_m"] * camera["resolution_px"][0] / camera["sensor_size_m"][0]
-    assert abs(fx / true_fx - 1.0) < 1e-3
-    assert document["capture_init"]["intrinsics"]["focal_length_source"] == "markers"
+    calibrated = document["capture_init"]["intrinsics"]["calibration_focal_px"]
+    assert fx == pytest.approx(calibrated["value"], rel=1e-12)
+    assert abs(fx - true_fx) < 3.0 * calibrated["standard_error"]
     load_capture(tmp_path / "capture")
 
 
@@ -150,6 +193,11 @@ def test_cli_capture_init_and_its_one_line_errors(example, tmp_path, capsys):
     bad = json.loads(json.dumps(setup))
     bad["sensor"] = {"gain_e_per_dn": -1.0, "read_noise_e": 3.0}
     refused(_photos(example), "setup.sensor.gain_e_per_dn", bad)
+    # a lens calibration whose board layout names none of the printed markers: no view of the board
+    wrong_board = json.loads(json.dumps(setup))
+    for placement in wrong_board["lens"]["board"]["placements"]:
+        placement["id"] += 30
+    refused(_photos(example), "setup.lens: board_views: no frame gives a view of the board", wrong_board)
 
 
 def test_the_example_fits_to_the_truth_in_camera_units(example, initialised, tmp_path):

@@ -63,11 +63,30 @@ def _edit(path, value):
     (("scene", "light", "normal"), [0.0, 0.0, 0.0], "setup.scene"),
     (("kind",), "shadowfit.capture", 'setup.kind must be "shadowfit.setup"'),
     (("markers",), KeyError, "markers"),
+    (("lens",), {"calibration_photos": ["e.dng"]}, "setup.lens.board is required for a lens calibration"),
+    (("lens",), {"calibration_photos": [], "board": SETUP["markers"]}, "setup.lens.calibration_photos is empty"),
+    (("lens",), {"calibration_photos": ["a.dng"], "board": SETUP["markers"]},
+     'setup.lens.calibration_photos[0] = "a.dng" is listed twice'),
+    (("lens",), {"calibration_photos": ["e.dng"], "board": SETUP["markers"], "model": "fisheye"},
+     "setup.lens.model must be one of none, radial1, radial2, radial3, radial2_tangential"),
+    (("lens",), {"calibration_photos": ["e.dng"], "board": {"dictionary": "DICT_9X9"}}, "setup.lens.board"),
+    (("lens",), {"distortion": {"k1": "big"}}, "setup.lens.distortion.k1 must be a finite number [1]"),
+    (("lens",), {"distortion": {"k4": 0.1}}, "setup.lens.distortion"),
+    (("lens",), {"distortion": {"k1": 0.1}, "board": SETUP["markers"]}, "give either distortion"),
+    (("lens",), {"focal": 1.0}, "setup.lens"),
 ])
 def test_bad_setups_are_one_line(path, value, message):
     with pytest.raises(SetupError) as error:
         setup_from_dict(_edit(path, value))
     assert message in str(error.value) and "\n" not in str(error.value), str(error.value)
+
+
+def test_lens_sections():
+    calibrated = setup_from_dict(_edit(("lens",), {"calibration_photos": ["e.dng", "f.dng"], "board": SETUP["markers"]}))
+    assert calibrated.lens["calibration_photos"] == ("e.dng", "f.dng") and calibrated.lens["model"] == "radial2"
+    known = setup_from_dict(_edit(("lens",), {"distortion": {"k1": -0.1}}))
+    assert known.lens == {"distortion": {"k1": -0.1, "k2": 0.0, "p1": 0.0, "p2": 0.0, "k3": 0.0}}
+    assert setup_from_dict(copy.deepcopy(SETUP)).lens == {}
 
 
 def test_load_setup_names_the_file(tmp_path):

@@ -89,3 +89,20 @@ def test_float32_follows_the_inputs():
     assert x.dtype == jnp.float32 and y.dtype == jnp.float32
     back = distort(lens, x, y)
     np.testing.assert_allclose(np.asarray(back[0]), [10.0, 200.0], atol=2e-3)
+
+
+def test_footprint_area_ratio_is_the_area_of_the_undistorted_pixel():
+    """det(shape) against the shoelace area of a sensor pixel's boundary (64 points a side),
+    undistorted exactly: the flux share relative_illumination gives the pixel."""
+    lens = _lens()
+    centres = [(3.0, 4.0), (127.5, 95.5), (250.0, 180.0), (20.0, 170.0)]
+    t = np.arange(64) / 64 - 0.5  # each side from its first corner
+    for cx, cy in centres:
+        side = [np.stack([t, np.full_like(t, -0.5)], -1), np.stack([np.full_like(t, 0.5), t], -1),
+                np.stack([-t, np.full_like(t, 0.5)], -1), np.stack([np.full_like(t, -0.5), -t], -1)]
+        boundary = np.concatenate(side) + [cx, cy]
+        ux, uy = (np.asarray(a) for a in undistort(lens, boundary[:, 0], boundary[:, 1]))
+        area = 0.5 * np.sum(ux * np.roll(uy, -1) - np.roll(ux, -1) * uy)
+        _, _, shape = ideal_footprints(lens, jnp.asarray(cx), jnp.asarray(cy))
+        # the centre's det differs from the pixel's mean at second order (1.0e-6 at the (3, 4) corner, det 1.12)
+        assert abs(float(np.linalg.det(np.asarray(shape))) / area - 1.0) < 3e-6
