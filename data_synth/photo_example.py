@@ -2,7 +2,7 @@
 
 ``write_photo_example(directory)`` photographs the embedded example scene and plan
 (``data_synth/data/photo_example_scene.json``, ``photo_example_plan.json``: a rect panel light,
-a grey receiver with a reference patch and eight printed ArUco markers, a black plate casting a
+a grey receiver with a reference patch and seven printed ArUco markers, a black plate casting a
 soft shadow, a realistic sensor with PRNU, fixed-offset and dark-current hot pixels, a bracket
 at the base pose and a light-distance step) through data_synth's supersampled path, and lays
 it out as a photographer's folder:

@@ -540,20 +540,8 @@ def with_mapping_uncertainty(result: FitResult, capture: Capture, problem) -> Fi
         return result
     share, poses = mapping_uncertainty.mapping_covariance(problem, result.theta, np.asarray(capture.homographies),
                                                          fits)
-    covariance = result.covariance_theta + share
-    sigma = np.sqrt(np.diag(covariance))
-    statistical, mapping, errors = {}, {}, {}
-    for name in result.layout.names:
-        sl = result.layout.slices[name]
-        jacobian = model.natural_jacobian(name, result.theta[sl])
-        errors[name] = jacobian * sigma[sl]
-        statistical[name] = (jacobian * np.sqrt(np.diag(result.covariance_theta))[sl]).tolist()
-        mapping[name] = (jacobian * np.sqrt(np.diag(share))[sl]).tolist()
-    data = dict(result.data or {})
-    data["fiducial_mapping"] = {"standard_errors_statistical": statistical, "standard_errors_mapping": mapping,
-                                "poses": poses}
-    return dataclasses.replace(result, covariance_theta=covariance, standard_errors=errors,
-                               correlation=covariance / np.outer(sigma, sigma), data=data)
+    return _with_covariance_share(result, share, "fiducial_mapping", "standard_errors_statistical",
+                                  "standard_errors_mapping", {"poses": poses})
 
 
 def with_lens_uncertainty(result: FitResult, capture: Capture, problem) -> FitResult:
@@ -561,18 +549,27 @@ def with_lens_uncertainty(result: FitResult, capture: Capture, problem) -> FitRe
     added to its covariance (:mod:`fit.lens_uncertainty`); ``data["lens_distortion"]`` gets the
     error budget: each parameter's standard error before it and the lens's share."""
     share, report = lens_uncertainty.lens_covariance(problem, result.theta, capture)
+    return _with_covariance_share(result, share, "lens_distortion", "standard_errors_without_lens",
+                                  "standard_errors_lens", report)
+
+
+def _with_covariance_share(result: FitResult, share, key: str, before_key: str, share_key: str,
+                           extra: dict) -> FitResult:
+    """The result with ``share`` (P, P) added to theta's covariance; ``data[key]`` gets each
+    parameter's standard errors (natural units) before it (``before_key``) and of the share alone
+    (``share_key``), and ``extra``."""
     before = result.covariance_theta
     covariance = before + share
     sigma = np.sqrt(np.diag(covariance))
-    without, lens_part, errors = {}, {}, {}
+    before_errors, share_errors, errors = {}, {}, {}
     for name in result.layout.names:
         sl = result.layout.slices[name]
         jacobian = model.natural_jacobian(name, result.theta[sl])
         errors[name] = jacobian * sigma[sl]
-        without[name] = (jacobian * np.sqrt(np.diag(before))[sl]).tolist()
-        lens_part[name] = (jacobian * np.sqrt(np.diag(share))[sl]).tolist()
+        before_errors[name] = (jacobian * np.sqrt(np.diag(before))[sl]).tolist()
+        share_errors[name] = (jacobian * np.sqrt(np.diag(share))[sl]).tolist()
     data = dict(result.data or {})
-    data["lens_distortion"] = {"standard_errors_without_lens": without, "standard_errors_lens": lens_part, **report}
+    data[key] = {before_key: before_errors, share_key: share_errors, **extra}
     return dataclasses.replace(result, covariance_theta=covariance, standard_errors=errors,
                                correlation=covariance / np.outer(sigma, sigma), data=data)
 

@@ -198,12 +198,8 @@ def _lens(lens, seen) -> dict:
     for key in ("calibration_photos", "board"):
         if key not in lens:
             raise SetupError(f"{path}.{key} is required for a lens calibration (or give {path}.distortion)")
-    photos = lens["calibration_photos"]
-    list_of(photos, f"{path}.calibration_photos")
-    if not photos:
-        raise SetupError(f"{path}.calibration_photos is empty: a calibration needs at least one photo of the board")
-    for k, name in enumerate(photos):
-        _photo_name(name, f"{path}.calibration_photos[{k}]", seen)
+    photos = _photo_list(lens["calibration_photos"], f"{path}.calibration_photos", seen,
+                         "a calibration needs at least one photo of the board")
     try:
         layout_from_dict(lens["board"], f"{path}.board")
     except ValueError as error:
@@ -227,12 +223,7 @@ def _pose(pose, p, scene, unknown, seen) -> PoseSetup:
     elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise SetupError(f"{path}.value must be a number [{SERIES_UNITS[series]}] for the {series} series, "
                          f"got {show(value)}")
-    photos = pose["photos"]
-    list_of(photos, f"{path}.photos")
-    if not photos:
-        raise SetupError(f"{path}.photos is empty: a pose needs at least one photo")
-    for k, name in enumerate(photos):
-        _photo_name(name, f"{path}.photos[{k}]", seen)
+    photos = _photo_list(pose["photos"], f"{path}.photos", seen, "a pose needs at least one photo")
     exposures = pose.get("exposures_s")
     if exposures is not None:
         list_of(exposures, f"{path}.exposures_s")
@@ -253,6 +244,16 @@ def _pose(pose, p, scene, unknown, seen) -> PoseSetup:
     _checked_scene(pose_scene, unknown, f"{path} (its scene)")
     return PoseSetup(index=p, series=series, value=None if value is None else float(value),
                      scene=_nulled(pose_scene, unknown), photos=tuple(photos), exposures_s=exposures)
+
+
+def _photo_list(photos, path, seen, need: str) -> list:
+    """A non-empty list of file names, each named once in the whole set-up (``seen``)."""
+    list_of(photos, path)
+    if not photos:
+        raise SetupError(f"{path} is empty: {need}")
+    for k, name in enumerate(photos):
+        _photo_name(name, f"{path}[{k}]", seen)
+    return photos
 
 
 def _photo_name(name, path, seen) -> None:

@@ -27,21 +27,11 @@ from formats.scene_file import scene_from_dict
 from render.camera import project
 from render.distortion import distort, lens_distortion
 from render.scene import receiver_points
+from tests.fit.test_markers import CENTERS_ST_M, LAYOUT, SCENE  # the marker sheet and scene of the marker tests
 
 NX, NY = 256, 192  # px
 PITCH = 19.2e-6  # m: as tests/fit/test_markers.py
 K1 = -0.1  # [1]: barrel; about 2 px at the frame's corners of this camera (f = 417 px)
-ROTATIONS_DEG = (0.0, 90.0, 37.0, 180.0, -90.0, 15.0, 0.0, 60.0)
-CENTERS_ST_M = ((-0.38, -0.25), (-0.13, -0.25), (0.13, -0.25), (0.38, -0.25),
-                (-0.38, 0.22), (-0.16, 0.22), (0.16, 0.22), (0.38, 0.22))
-LAYOUT = {"dictionary": "DICT_4X4_50", "side_m": 0.12, "black_albedo": 0.04,
-          "placements": [{"id": k, "center_st_m": list(c), "rotation_deg": r}
-                         for k, (c, r) in enumerate(zip(CENTERS_ST_M, ROTATIONS_DEG))]}
-SCENE = {
-    "light": {"shape": "rect", "center": [0.0, 0.0, 1.2], "normal": [0.0, 0.0, -1.0], "u_axis": [1.0, 0.0, 0.0],
-              "size": [0.4, 0.4], "radiance": 100.0},
-    "receiver": {"albedo": 0.8, "patches": [{"center": [0.0, 0.0], "size": [0.15, 0.15], "albedo": 0.95}]},
-}
 PLAN = {
     "camera": {"position": [0.0, -0.7, 1.5], "look_at": [0.0, 0.0, 0.0], "focal_length_m": 0.008,
                "sensor_size_m": [NX * PITCH, NY * PITCH], "resolution": [NX, NY]},
