@@ -334,17 +334,21 @@ Your own photos (docs/photos.md).
   capture init PHOTOS... --geometry SETUP.json -o DIR
       reads each RAW file's exposure, ISO, f-number, focal length, make and
       model, size, CFA pattern and levels (LibRaw and the EXIF, which must
-      agree); groups the frames into poses as SETUP.json lists them; finds
-      the printed ArUco markers in every pose (the pixel-to-receiver
-      homography and its reprojection error); estimates the gain and read
+      agree); groups the frames into poses as SETUP.json lists them;
+      calibrates the lens (focal length and distortion, OpenCV's
+      calibrateCamera) from photos of a printed marker board where
+      SETUP.json's lens lists them; finds the printed ArUco markers in every
+      pose (the pixel-to-receiver homography of the undistorted corners and
+      its reprojection error); estimates the gain and read
       noise by photon transfer unless SETUP.json gives them; and writes a
       capture directory that `shadowfit fit` accepts, with the responsivity
       null unless SETUP.json gives it (the emission is then fitted in camera
       units, DN/s).
   capture example -o DIR
       writes the shipped synthetic example: photos/ (DNGs with a real
-      camera's EXIF, rendered markers, PRNU and dark current), SETUP.json
-      and truth.json.
+      camera's EXIF, rendered markers, a barrel-distorting lens, PRNU and
+      dark current, and six photos of a calibration board), SETUP.json and
+      truth.json.
 
 Exit status: 0 on success, 2 on bad input (one line naming the file or the
 field, nothing written).
@@ -357,7 +361,7 @@ def _add_capture(commands) -> None:
     actions = capture.add_subparsers(dest="action", metavar="ACTION", required=True, parser_class=_Parser)
     init = actions.add_parser("init", help="RAW photos + SETUP.json -> a capture directory",
                               description=CAPTURE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    init.add_argument("photos", nargs="+", metavar="PHOTO", help="RAW files (light and dark frames), e.g. photos/*.dng")
+    init.add_argument("photos", nargs="+", metavar="PHOTO", help="RAW files (light, dark and lens-calibration frames), e.g. photos/*.dng")
     init.add_argument("--geometry", required=True, metavar="SETUP.json",
                       help="what you measured: the light, receiver, patches, occluders, markers and which photo "
                       "belongs to which pose (docs/photos.md)")
