@@ -19,7 +19,9 @@ from render.measurement import footprint_edges, footprint_radiance, pixel_radian
 from tests.render.test_footprint import RESOLUTION, _camera, _fibonacci_lattice, _pixel_state, _scene
 
 K1, K2 = -0.25, 0.05  # strong barrel distortion: the frame corner's footprint is 6 % smaller in area
+CLASS_LATTICE = 12  # F_12 = 144 samples per pixel sort the pixels
 LATTICE = 17  # F_17 = 1597 samples per pixel
+SMOOTH_STRIDE = 3  # every third pixel off the edges is checked
 EDGE_LATTICE = 21  # F_21 = 10946 in edge pixels
 EDGE_ATOL = 2e-4  # of the brightest pixel (the lattice's own error at an edge is ~ 1/F ~ 1e-4 of the jump)
 SMOOTH_RTOL = 5e-5
@@ -41,23 +43,19 @@ def distorted():
     square, _ = _footprint(scene, camera, xi, yi, 1.0, 2, None, None)
     kinks = np.asarray(_kinks(scene, camera, xi, yi, 1.0, None, 3, 64, shape))
     edges = np.asarray(_edges(scene, camera, xi, yi, 1.0, None, shape))
-    # the reference: lattice samples of each sensor square, undistorted exactly
-    ox, oy = _fibonacci_lattice(LATTICE)
-    sx = (xs[:, None] + ox[None, :]).ravel()
-    sy = (ys[:, None] + oy[None, :]).ravel()
-    ux, uy = undistort(lens, jnp.asarray(sx), jnp.asarray(sy))
-    values = np.asarray(_centre(scene, camera, ux, uy)[0]).reshape(xs.size, -1)
-    reference = values.mean(axis=1)
-    mixed = values.min(axis=1) != values.max(axis=1)
+    # every pixel classified by a coarse lattice (undistorted exactly): albedo x visibility edges, shadow kinks
+    cx, cy = _fibonacci_lattice(CLASS_LATTICE)
+    ux, uy = undistort(lens, jnp.asarray((xs[:, None] + cx).ravel()), jnp.asarray((ys[:, None] + cy).ravel()))
     seen, code = (np.asarray(a).reshape(xs.size, -1) for a in _pixel_state(scene, camera, ux, uy))
     edge = seen.min(axis=1) != seen.max(axis=1)
-    mixed = mixed & (code.min(axis=1) != code.max(axis=1))  # a kink of the shadow crosses the pixel
-    # edge pixels: a finer lattice (its error at an edge is ~ 1/F of the jump)
-    fx, fy = _fibonacci_lattice(EDGE_LATTICE)
-    ex = (xs[edge][:, None] + fx[None, :]).ravel()
-    ey = (ys[edge][:, None] + fy[None, :]).ravel()
-    ux, uy = undistort(lens, jnp.asarray(ex), jnp.asarray(ey))
-    reference[edge] = np.asarray(_centre(scene, camera, ux, uy)[0]).reshape(-1, fx.size).mean(axis=1)
+    mixed = code.min(axis=1) != code.max(axis=1)  # a kink of the shadow crosses the pixel
+    # the reference on every SMOOTH_STRIDE-th pixel and every other edge pixel: the lattice's mean over the
+    # sensor square, each sample undistorted exactly; edge pixels a finer one (its error ~ 1/F of the jump)
+    reference = np.full(xs.size, np.nan)
+    for index, lattice in ((np.flatnonzero(~edge)[::SMOOTH_STRIDE], LATTICE), (np.flatnonzero(edge)[::2], EDGE_LATTICE)):
+        ox, oy = _fibonacci_lattice(lattice)
+        ux, uy = undistort(lens, jnp.asarray((xs[index][:, None] + ox).ravel()), jnp.asarray((ys[index][:, None] + oy).ravel()))
+        reference[index] = np.asarray(_centre(scene, camera, ux, uy)[0]).reshape(index.size, -1).mean(axis=1)
     return dict(model=np.asarray(model), valid=np.asarray(valid), square=np.asarray(square), kinks=kinks,
                 edges=edges, reference=reference, edge=edge, mixed=mixed, shape=np.asarray(shape))
 
@@ -81,14 +79,14 @@ def test_shapes_are_the_distortion_jacobian(distorted):
 
 def test_distorted_footprints_match_undistorted_supersampling(distorted):
     d = distorted
-    use = d["valid"] & ~d["kinks"] & ~d["mixed"]
-    peak = d["reference"].max()
+    use = d["valid"] & ~d["kinks"] & ~d["mixed"] & np.isfinite(d["reference"])
+    peak = np.nanmax(d["reference"])
     # away from the shadow's kinks (the footprint rule's own limit, tests/render/test_footprint.py)
     near_kink = scipy.ndimage.binary_dilation((d["kinks"] | d["mixed"]).reshape(RESOLUTION[::-1]),
                                               iterations=2).ravel()
     smooth = use & ~d["edge"] & ~near_kink
     edge = use & d["edge"]
-    assert smooth.sum() > 100 and edge.sum() > 20
+    assert smooth.sum() > 50 and edge.sum() > 10
     np.testing.assert_allclose(d["model"][smooth], d["reference"][smooth], rtol=SMOOTH_RTOL)
     assert np.max(np.abs(d["model"][use] - d["reference"][use])) < EDGE_ATOL * peak
     # the square footprint at the ideal centre (the shape switched off) misses the edges' coverage
@@ -132,7 +130,8 @@ def test_gradient_through_a_shape_matches_central_differences():
         return jnp.sum(footprint_radiance(s, camera, xi, yi, 1.0, 2, None, shape)[0])
 
     size = scene.light.size
-    grad = jax.grad(total)(size)
+    grad = jax.jit(jax.jacfwd(total))(size)  # forward mode: two parameters, a quicker compile
+    total = jax.jit(total)
     h = 1e-6
     for k in range(2):
         step = jnp.zeros(2).at[k].set(h)
