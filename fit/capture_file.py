@@ -153,8 +153,15 @@ class Capture:
     def ideal_values(self, x=None, y=None):
         """(x_i, y_i, shape) of the values (or of sensor coordinates x, y [px]) in the ideal image:
         their undistorted centres [px] and footprint shapes d(ideal)/d(sensor) (..., 2, 2); the
-        coordinates themselves and None without a lens distortion (:func:`fit.lens.ideal_footprints`)."""
+        coordinates themselves and None without a lens distortion (:func:`fit.lens.ideal_footprints`);
+        the values' own are computed once per capture."""
+        if x is None and y is None:
+            return self._ideal_values
         return lens.ideal_footprints(self.distortion, self.x_px if x is None else x, self.y_px if y is None else y)
+
+    @functools.cached_property
+    def _ideal_values(self):
+        return lens.ideal_footprints(self.distortion, self.x_px, self.y_px)  # a new capture (replace) starts anew
 
     def pose_scenes(self, fill: dict | None = None) -> tuple:
         """Every pose's :class:`render.scene.Scene` (float64), its unknown (null) fields set from

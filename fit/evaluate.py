@@ -189,12 +189,12 @@ def map_values(capture, p: int, function, coordinates=None) -> np.ndarray:
         capture.camera, None if homographies is None else jnp.asarray(homographies[p]))
     x, y, footprint = capture.ideal_values(*(() if coordinates is None else coordinates))
     size = np.shape(x)
-    per_value = (np.ravel(x) + dx, np.ravel(y) + dy)
-    if footprint is None:
-        return by_chunks(lambda xs, ys: function(camera, jnp.asarray(xs), jnp.asarray(ys), homography, None),
-                         int(np.size(x)), per_value).reshape(size)
-    return by_chunks(lambda xs, ys, a: function(camera, jnp.asarray(xs), jnp.asarray(ys), homography, jnp.asarray(a)),
-                     int(np.size(x)), per_value + (footprint.reshape(-1, 2, 2),)).reshape(size)
+    per_value = (np.ravel(x) + dx, np.ravel(y) + dy) + (() if footprint is None else (footprint.reshape(-1, 2, 2),))
+
+    def call(xs, ys, shape=None):
+        return function(camera, jnp.asarray(xs), jnp.asarray(ys), homography, None if shape is None else jnp.asarray(shape))
+
+    return by_chunks(call, int(np.size(x)), per_value).reshape(size)
 
 
 @dataclasses.dataclass

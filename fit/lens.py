@@ -85,7 +85,7 @@ def undistort_pixels(lens, xy) -> np.ndarray:
     if lens is None:
         return xy
     x, y = _normalised(lens, xy[..., 0], xy[..., 1])
-    flat = lens_model._undistort_normalised(lens, np.stack([x.ravel(), y.ravel()], axis=-1))
+    flat = lens_model.undistort_normalised_numpy(lens, np.stack([x.ravel(), y.ravel()], axis=-1))
     ideal = flat * lens.focal_px + lens.principal_point_px
     return ideal.reshape(xy.shape)
 
@@ -96,7 +96,7 @@ def distort_pixels(lens, xy) -> np.ndarray:
     if lens is None:
         return xy
     x, y = _normalised(lens, xy[..., 0], xy[..., 1])
-    xd, yd = lens_model._normalised_distortion(lens, x, y)
+    xd, yd = lens_model.distort_normalised(lens, x, y)
     return np.stack([xd * lens.focal_px[0] + lens.principal_point_px[0],
                      yd * lens.focal_px[1] + lens.principal_point_px[1]], axis=-1)
 
@@ -109,12 +109,8 @@ def ideal_footprints(lens, x, y):
     if lens is None:
         return x, y, None
     ideal = undistort_pixels(lens, np.stack([x, y], axis=-1))
-    u, v = _normalised(lens, ideal[..., 0], ideal[..., 1])
-    a, b, c, e = lens_model._normalised_jacobian(lens, u, v)
-    det = a * e - b * c
-    fx, fy = lens.focal_px
-    shape = np.stack([np.stack([e / det, -b / det * fx / fy], axis=-1),
-                      np.stack([-c / det * fy / fx, a / det], axis=-1)], axis=-2)
+    (s00, s01), (s10, s11) = lens_model.footprint_shape_entries(lens, ideal[..., 0], ideal[..., 1])
+    shape = np.stack([np.stack([s00, s01], axis=-1), np.stack([s10, s11], axis=-1)], axis=-2)
     return ideal[..., 0], ideal[..., 1], shape
 
 

@@ -62,15 +62,16 @@ def covariance_from_document(document, distortion_doc, field: str = "camera.dist
     return tuple(names), 0.5 * (matrix + matrix.T)
 
 
-def _moved_problem(problem, capture, coefficients: dict, illumination):
+def _moved_problem(problem, capture, coefficients: dict, illumination, base_illumination):
     """The problem with the lens's coefficients replaced: the values' ideal centres and shapes, their
-    responses (the relative illumination's ratio), and with fiducials the homographies."""
+    responses (the relative illumination's ratio to ``base_illumination``, the capture's own), and
+    with fiducials the homographies."""
     from fit import capture_file, fitter
 
     moved_lens = lens.from_document(coefficients, capture.camera)
     moved = dataclasses.replace(capture, distortion=moved_lens)
     x, y, shape = moved.ideal_values()
-    ratio = illumination(moved_lens) / illumination(capture.distortion)
+    ratio = illumination(moved_lens) / base_illumination
     data = problem.data
     dtype = data.x.dtype
     psf_x, psf_y, psf_shape = fitter._psf_grid(moved, problem.measurement)
@@ -97,6 +98,7 @@ def lens_covariance(problem, theta, capture) -> tuple[np.ndarray, dict]:
     normal, gradient, _ = problem.normal_equations(theta)
     base_step = evaluate.gauss_newton_step(normal, gradient)
     illumination = capture_file.relative_illumination_of(capture)
+    base_illumination = illumination(capture.distortion)
     share = np.zeros((theta.size, theta.size))
     eigenvalues, vectors = np.linalg.eigh(sigma_k)
     directions = 0
@@ -106,7 +108,7 @@ def lens_covariance(problem, theta, capture) -> tuple[np.ndarray, dict]:
         coefficients = dict(base)
         for name, component in zip(names, vector):
             coefficients[name] = base[name] + float(np.sqrt(value) * component)
-        other = _moved_problem(problem, capture, coefficients, illumination)
+        other = _moved_problem(problem, capture, coefficients, illumination, base_illumination)
         moved_normal, moved_gradient, _ = other.normal_equations(theta)
         shift = -(evaluate.gauss_newton_step(moved_normal, moved_gradient) - base_step)
         share += np.outer(shift, shift)

@@ -539,14 +539,16 @@ def marker_homography(detections, layout, frame_label: str, distortion=None) -> 
         listed = f" (ids {', '.join(str(i) for i in found)})" if found else ""
         raise MarkerError(f"{frame_label}: {len(found)} of {len(layout.ids)} markers found{listed}; "
                           f"a homography needs at least {MIN_MARKERS} markers")
+    if distortion is not None:  # the ideal image's corners, once
+        from fit import lens
+
+        ideal = {id(d): lens.undistort_pixels(distortion, d.corners_px) for d in candidates}
+    else:
+        ideal = {id(d): d.corners_px for d in candidates}
     rejected = []
     while True:
         st = np.concatenate([receiver_corners[d.id] for d in candidates])
-        px = np.concatenate([d.corners_px for d in candidates])
-        if distortion is not None:
-            from fit import lens
-
-            px = lens.undistort_pixels(distortion, px)
+        px = np.concatenate([ideal[id(d)] for d in candidates])
         pixel_from_receiver = _fit_pixel_from_receiver(st, px)
         errors = np.linalg.norm(_apply(pixel_from_receiver, st) - px, axis=1).reshape(-1, 4)
         worst = int(np.argmax(errors.max(axis=1)))

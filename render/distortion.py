@@ -124,15 +124,7 @@ def undistort(d: LensDistortion, x, y, steps: int = UNDISTORT_STEPS) -> tuple[Ar
     cx, cy = d.principal_point_px[0], d.principal_point_px[1]
     xt, yt = jnp.broadcast_arrays((jnp.asarray(x) - cx) / fx, (jnp.asarray(y) - cy) / fy)
 
-    def step(_, xy):
-        u, v = xy
-        du, dv = _normalised_distortion(d, u, v)
-        a, b, c, e = _normalised_jacobian(d, u, v)
-        ru, rv = du - xt, dv - yt
-        det = a * e - b * c
-        return u - (e * ru - b * rv) / det, v - (a * rv - c * ru) / det
-
-    u, v = jax.lax.fori_loop(0, int(steps), step, (xt, yt))
+    u, v = jax.lax.fori_loop(0, int(steps), lambda _, uv: newton_step(d, uv[0], uv[1], xt, yt), (xt, yt))
     return fx * u + cx, fy * v + cy
 
 
@@ -146,14 +138,38 @@ def ideal_footprints(d: LensDistortion, x, y) -> tuple[Array, Array, Array]:
         {(x_i, y_i) + shape q} in the ideal image.
     """
     xi, yi = undistort(d, x, y)
+    (s00, s01), (s10, s11) = footprint_shape_entries(d, xi, yi)
+    shape = jnp.stack([jnp.stack([s00, s01], axis=-1), jnp.stack([s10, s11], axis=-1)], axis=-2)
+    return xi, yi, shape
+
+
+# ---------------------------------------------------------------- shared by the JAX and NumPy paths
+# Plain arithmetic on the lens's fields and the coordinates: NumPy arrays in, NumPy out (fit/lens.py,
+# the checks below); JAX arrays in, JAX out (the functions above).
+
+def newton_step(d: LensDistortion, u, v, xt, yt):
+    """One Newton step (u, v) -> (u', v') [1] towards the ideal normalised point whose distortion is
+    the sensor's normalised (xt, yt)."""
+    du, dv = _normalised_distortion(d, u, v)
+    a, b, c, e = _normalised_jacobian(d, u, v)
+    ru, rv = du - xt, dv - yt
+    det = a * e - b * c
+    return u - (e * ru - b * rv) / det, v - (a * rv - c * ru) / det
+
+
+def footprint_shape_entries(d: LensDistortion, x_ideal, y_ideal):
+    """((s00, s01), (s10, s11)): d(ideal px) / d(sensor px) [1] at ideal pixel coordinates,
+    diag(f) J^-1 diag(1 / f) with J the normalised distortion's Jacobian."""
     fx, fy = d.focal_px[0], d.focal_px[1]
     cx, cy = d.principal_point_px[0], d.principal_point_px[1]
-    a, b, c, e = _normalised_jacobian(d, (xi - cx) / fx, (yi - cy) / fy)
+    a, b, c, e = _normalised_jacobian(d, (x_ideal - cx) / fx, (y_ideal - cy) / fy)
     det = a * e - b * c
-    # d(ideal px) / d(sensor px) = diag(f) J^-1 diag(1 / f), J the normalised Jacobian
-    shape = jnp.stack([jnp.stack([e / det, -b / det * fx / fy], axis=-1),
-                       jnp.stack([-c / det * fy / fx, a / det], axis=-1)], axis=-2)
-    return xi, yi, shape
+    return (e / det, -b / det * fx / fy), (-c / det * fy / fx, a / det)
+
+
+def distort_normalised(d: LensDistortion, x, y):
+    """(x_d, y_d) [1] of ideal normalised coordinates (the model's formula; any array kind)."""
+    return _normalised_distortion(d, x, y)
 
 
 # ---------------------------------------------------------------- checks (NumPy, float64)
@@ -170,17 +186,13 @@ def _numpy_lens(coefficients) -> LensDistortion:
                           tangential=np.array([p1, p2]))
 
 
-def _undistort_normalised(lens: LensDistortion, xy: np.ndarray) -> np.ndarray:
+def undistort_normalised_numpy(lens: LensDistortion, xy: np.ndarray) -> np.ndarray:
     """:func:`undistort`'s Newton steps on normalised coordinates (N, 2), in float64 NumPy
-    (independent of jax_enable_x64); a diverging step gives inf or NaN."""
+    (independent of jax_enable_x64; ``lens`` with NumPy fields); a diverging step gives inf or NaN."""
     u, v = xy[:, 0].copy(), xy[:, 1].copy()
     with np.errstate(all="ignore"):
         for _ in range(UNDISTORT_STEPS):
-            du, dv = _normalised_distortion(lens, u, v)
-            a, b, c, e = _normalised_jacobian(lens, u, v)
-            ru, rv = du - xy[:, 0], dv - xy[:, 1]
-            det = a * e - b * c
-            u, v = u - (e * ru - b * rv) / det, v - (a * rv - c * ru) / det
+            u, v = newton_step(lens, u, v, xy[:, 0], xy[:, 1])
     return np.stack([u, v], axis=-1)
 
 
@@ -198,7 +210,7 @@ def invertibility_problem(coefficients, focal_px, resolution) -> str | None:
     fx, fy = (float(f) for f in focal_px)
     nx, ny = resolution
     sensor = np.array([[-nx / fx, -ny / fy], [nx / fx, -ny / fy], [nx / fx, ny / fy], [-nx / fx, ny / fy]]) / 2.0
-    ideal = _undistort_normalised(lens, sensor)
+    ideal = undistort_normalised_numpy(lens, sensor)
     with np.errstate(all="ignore"):
         returned = np.stack(_normalised_distortion(lens, ideal[:, 0], ideal[:, 1]), axis=-1)
     error = (float(np.max(np.abs((returned - sensor) * np.array([fx, fy]))))

@@ -287,12 +287,10 @@ def _distortion(camera, coefficients, resolution):
     if coefficients is None or camera is None:
         return None
     from fit import lens
-    from render.camera import look_at
+    from fit.capture_file import _camera  # the loader's stand-in camera of the fiducial mapping: its intrinsics
 
-    pinhole = look_at([0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], camera["focal_length_m"],
-                      camera["sensor_size_m"], resolution)
     try:
-        return lens.from_document(coefficients, pinhole, "setup.lens.distortion")
+        return lens.from_document(coefficients, _camera(camera, "fiducials", resolution), "setup.lens.distortion")
     except lens.LensError as error:
         raise InitError(str(error)) from None
 
