@@ -19,6 +19,11 @@ the light and a fixed cubature of the clipped polygon is accurate to far
 below the rounding error of the contour sum; this far-field branch is used
 when the light's radius is below ``FAR_FIELD_RATIO`` times its distance.
 
+The edge sum runs first in one fused loop over the points
+(:mod:`render.lean`) where the whole light is above the horizon; the
+careful form (series, power-of-two scaling, split sum) runs on the points
+that loop does not certify, gathered into chunks.
+
 References:
     J. H. Lambert, Photometria (1760); J. Arvo, "Applications of Irradiance
     Tensors to the Simulation of Non-Lambertian Phenomena", SIGGRAPH 1995
@@ -27,12 +32,14 @@ References:
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from render import quadrature
+from render import lean, quadrature
+from render._compact import compacted_map
 from render._soa import along, cross, dot
 from render._vector import safe_arctan2
 
@@ -46,6 +53,8 @@ SERIES_LIMIT = 1e-3
 FAR_FIELD_RATIO = 0.1
 # Points per direction of the conical product rule on each fan triangle.
 FAR_FIELD_ORDER = 5
+# Points per chunk of the careful edge sum, for the points the fast one does not certify.
+CAREFUL_CHUNK = 1024
 _FAR_BARY, _FAR_WEIGHTS = quadrature.triangle_conical_product(FAR_FIELD_ORDER)
 
 
@@ -165,7 +174,7 @@ def edge_split(a, b, normal):
     return w, r
 
 
-_SERIES_COEFFS = (1.0, -1.0 / 3, 1.0 / 5, -1.0 / 7, 1.0 / 9, -1.0 / 11)
+_SERIES_COEFFS = lean.SERIES_COEFFS
 
 
 def _atan_ratio_series(u):
@@ -406,6 +415,16 @@ def relative_vertices(center, offsets, points_t, in_front, stand_in):
     return vertices
 
 
+def _careful_edge_sum(center, offsets, points_t, normal, light_radius):
+    """-1/2 times the careful edge sum (E / L) of the light clipped to the
+    horizon, for points (3, C) all strictly in front of the light."""
+    unit = jnp.maximum(_norm(center[:, None] - points_t), light_radius)
+    vertices = jnp.stack([(center + offsets[k])[:, None] - points_t for k in range(offsets.shape[0])], axis=1) / unit
+    present = jnp.ones(vertices.shape[1:], bool)
+    starts, ends, present = clip_stacked(vertices, jnp.roll(vertices, -1, axis=1), present, horizon(normal))
+    return -0.5 * contour_sum_stacked(Segments((starts,), (ends,), (present,)), normal)
+
+
 def polygon_irradiance(center, offsets, radiance, points, normal):
     """Irradiance E [W/m^2] from a uniform convex polygon light, unoccluded.
 
@@ -443,10 +462,20 @@ def polygon_irradiance(center, offsets, radiance, points, normal):
     # nothing underflows or overflows (float32 at micrometre scales).
     unit = jnp.maximum(_norm(apex), light_radius)
     unit_far = _norm(apex_far)
-    vertices = jnp.stack(relative_vertices(center, offsets, points_t, in_front, stand_in), axis=1) / unit
-    present = jnp.ones(vertices.shape[1:], bool)
-    starts, ends, present = clip_stacked(vertices, jnp.roll(vertices, -1, axis=1), present, horizon(normal))
-    exact = -0.5 * contour_sum_stacked(Segments((starts,), (ends,), (present,)), normal)
+    # The edge sum in one fused loop where it certifies itself (render.lean);
+    # the careful form, on the compacted remainder, elsewhere.
+    vertices = [lean.components(v / unit) for v in relative_vertices(center, offsets, points_t, in_front, stand_in)]
+    # (Only where the whole light is above the horizon: no clipping, a smaller loop.)
+    above = functools.reduce(jnp.logical_and, [lean.dot(v, normal) > 0 for v in vertices])
+    fast = lean.certified_sum(lean.polygon(vertices), normal, SERIES_LIMIT, WINDING_TOLERANCE)
+    uncertified = jnp.isnan(fast) | ~above
+    need = uncertified & in_front & ~far
+
+    def careful(rows):
+        return _careful_edge_sum(center, offsets, points_t[:, rows], normal, light_radius)
+
+    slow = compacted_map(need, careful, CAREFUL_CHUNK, points.dtype)
+    exact = jnp.where(need, slow, -0.5 * jnp.where(uncertified, 0.0, fast))
     cubed = jax.lax.cond(
         jnp.any(use_far),
         lambda: _cubature(offsets.T[:, :, None] / unit_far, apex_far / unit_far, normal, light_normal),

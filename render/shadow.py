@@ -25,7 +25,12 @@ occluders that can reach it (bounding cones that overlap the light's) and
 the points in umbra (every ray to a light vertex hits one convex occluder:
 the result is exactly 0). Only the remaining points are gathered, in
 chunks, into the clipping kernel; the kernel skips the pieces and the
-intersections that no point of the chunk can see. A scene without
+intersections that no point of the chunk can see. For a polygon light a
+fused kernel (:mod:`render.lean`, one piece clipped by the light's cone in
+one loop over the points) runs first and certifies each point's result;
+the careful kernel runs only on the points it refuses (occluders crossing
+the light's plane or the horizon, points where two occluders' cones meet,
+edge sums the careful kernel would split). A scene without
 occluders runs the unoccluded renderer alone, and a point that no occluder
 reaches gets exactly the unoccluded value.
 
@@ -42,14 +47,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from render import lean
 from render import polygon as poly
 from render import raytrace
 from render.disk_shadow import blocked_disk_value
+from render._compact import compacted_map
 from render._soa import cross, dot
 from render.scene import BoxOccluder, PolygonOccluder, QuadOccluder, box_face_normals, box_faces, quad_vertices
 
-# Points per chunk of the clipping kernel.
+# Points per chunk of the careful clipping kernel.
 CHUNK = 512
+# Points per chunk of the fused clipping kernel (render.lean), tried first:
+# large, so that XLA spreads each loop over the CPU's threads.
+LEAN_CHUNK = 32768
+# The fused kernel is compiled only for calls with at least this many
+# points (it adds seconds of compilation, which small calls do not repay).
+LEAN_MIN_POINTS = 8192
 # A chord from the light-plane cut that subtends less than this angle [rad]
 # is not used as a clipping plane (its plane would be rounding noise); the
 # region it would cut off is smaller than its angle.
@@ -219,6 +232,8 @@ class PieceArrays(NamedTuple):
         one_sided: (P,) bool, True for box faces.
         edges: (P, M) bool, False for the padding edges.
         owner: (P,) int, the occluder each piece belongs to (NumPy, static).
+        counts: (P,) int, each piece's own vertex count (NumPy, static).
+        sided: (P,) bool, ``one_sided`` as NumPy (static).
     """
 
     vertices: jax.Array
@@ -226,6 +241,8 @@ class PieceArrays(NamedTuple):
     one_sided: jax.Array
     edges: jax.Array
     owner: object
+    counts: object = None
+    sided: object = None
 
 
 def stack_pieces(occluders) -> PieceArrays:
@@ -245,7 +262,8 @@ def stack_pieces(occluders) -> PieceArrays:
         edges[-1][m - 1] = True  # the closing edge, last vertex (or its copy) -> first
     return PieceArrays(jnp.stack(vertices), jnp.stack([p.normal for p in pieces]),
                        jnp.asarray([p.one_sided for p in pieces]), jnp.asarray(np.stack(edges)),
-                       np.asarray(owner))
+                       np.asarray(owner), np.array([p.vertices.shape[0] for p in pieces]),
+                       np.array([p.one_sided for p in pieces]))
 
 
 def _height(m, b, p):
@@ -424,32 +442,72 @@ def _blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal
     return total
 
 
-def _chunked(need, kernel, chunk, dtype):
-    """kernel(rows) over the indices of the points where ``need``, gathered
-    into chunks of ``chunk`` rows; 0 elsewhere. (N,) -> (N,).
+def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, normal, reach):
+    """:func:`_blocked_kernel` of a polygon light with fused loops
+    (:mod:`render.lean`), NaN where it does not certify itself.
 
-    The needed points are compacted to the front (a prefix sum, no sort);
-    chunks past the last needed point are skipped by a conditional, and the
-    empty slots of the last chunk repeat a needed point.
+    Certified where the pieces lie wholly in front of the light's plane and
+    above the point's horizon (those clips are then void: a piece is
+    clipped by the light's cone alone), no two occluders' cones meet (an
+    intersection's fused loop compiles into a far larger program: there the
+    careful kernel runs), and every edge sum certifies itself. Elsewhere
+    NaN: the caller sends those points through the careful kernel. One piece's term is compiled once and looped over
+    (the compiled program does not grow with the number of pieces).
     """
-    n = need.shape[0]
-    chunk = max(1, min(chunk, n))
-    chunks = -(-n // chunk)
-    slots = chunks * chunk
-    position = jnp.cumsum(need.astype(jnp.int32)) - 1
-    count = position[-1] + 1
-    first = jnp.argmax(need).astype(jnp.int32)
-    order = jnp.full(slots, first, jnp.int32).at[jnp.where(need, position, slots)].set(
-        jnp.arange(n, dtype=jnp.int32), mode="drop")
+    dtype = points_t.dtype
+    light_normal = poly.polygon_normal(offsets)
+    light_radius = jnp.max(jnp.sqrt(jnp.sum(offsets * offsets, axis=-1)))
+    unit = jnp.maximum(poly._norm(light_center[:, None] - points_t), light_radius)
+    light = [lean.components(((light_center + offsets[k])[:, None] - points_t) / unit)
+             for k in range(offsets.shape[0])]
+    cone = [lean.cross(light[(k + 1) % len(light)], light[k]) for k in range(len(light))]  # -(l_k x l_k+1)
+    zeros = jnp.zeros(points_t.shape[1:], dtype)
+    m_count = pieces.vertices.shape[1]
 
-    def body(args):
-        index, rows = args
-        return jax.lax.cond(index * chunk < count, lambda: kernel(rows), lambda: jnp.zeros(chunk, dtype))
+    def setup(i):
+        """Piece i's vertices relative to the points, its weight, whether its clips are void."""
+        rel = [lean.components((pieces.vertices[i, j][:, None] - points_t) / unit) for j in range(m_count)]
+        void = jnp.asarray(True)
+        for v in rel:
+            void = void & (lean.dot(light_normal, tuple(v[c] - light[0][c] for c in range(3))) >= 0)
+            void = void & (lean.dot(normal, v) >= 0)
+        facing = -lean.dot(pieces.normals[i], rel[0])
+        sign = jnp.sign(facing)
+        weight = jnp.where(pieces.one_sided[i], jnp.where(facing > 0, 1.0, 0.0), sign).astype(dtype)
+        return rel, sign, weight, void
 
-    values = jax.lax.map(body, (jnp.arange(chunks, dtype=jnp.int32), order.reshape(chunks, chunk)))
-    valid = jnp.arange(slots) < count
-    target = jnp.where(valid, order, n)
-    return jnp.zeros(n, dtype).at[target].add(jnp.where(valid, values.reshape(slots), 0.0), mode="drop")
+    def clipped(rel):
+        # Padding vertices repeat the last one: their edges are points, and add nothing.
+        contour = lean.polygon(rel)
+        for m in cone:
+            contour = lean.clip(contour, lambda p, m=m: lean.dot(m, p))
+        return contour
+
+    def value(contour, weight, void):
+        total = lean.certified_sum(contour, normal, poly.SERIES_LIMIT, poly.WINDING_TOLERANCE)
+        return jnp.where(void, jnp.where(weight != 0, -0.5 * weight * total, 0.0), jnp.nan)
+
+    def single(i):
+        rel, _, weight, void = setup(i)
+        return jax.lax.cond(jnp.any(weight != 0), lambda: value(clipped(rel), weight, void), lambda: zeros)
+
+    def summed(function, items):
+        items = jnp.asarray(np.asarray(items, np.int32))
+        if items.shape[0] == 1:
+            return function(items[0])
+        return jnp.sum(jax.lax.map(function, items), axis=0)
+
+    owner = pieces.owner
+    total = zeros
+    for size in range(1, reach.shape[0] + 1):
+        for subset in itertools.combinations(range(reach.shape[0]), size):
+            seen_by = jnp.all(reach[np.array(subset)], axis=0)
+            if size == 1:
+                term = lambda subset=subset: summed(single, np.flatnonzero(owner == subset[0]))
+            else:  # two cones meet: the careful kernel (fused, an intersection compiles into a far larger loop)
+                term = lambda seen_by=seen_by: jnp.where(seen_by, jnp.nan, 0.0).astype(dtype)
+            total = total + jax.lax.cond(jnp.any(seen_by), term, lambda: zeros)
+    return total
 
 
 def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occluders, chunk=CHUNK, cull=True):
@@ -476,7 +534,7 @@ def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occlu
 
 
 def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, normal, occluders, chunk=CHUNK,
-                     cull=True, disk_radius=None):
+                     cull=True, disk_radius=None, lean_chunk=LEAN_CHUNK):
     """E = free - (irradiance of the blocked part of the polygon ``offsets``).
 
     Args:
@@ -493,6 +551,11 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
         disk_radius: None for a polygon light; the radius [m] of a disk
             light centred on ``center``, whose shadow is then exact; pass
             ``offsets`` = ``cover_offsets`` = a polygon circumscribing it.
+        lean_chunk: points per chunk of the fused kernel
+            (:func:`_lean_blocked_kernel`), tried first for a polygon light;
+            0 sends every point through the careful kernel (for tests and
+            benchmarks: the results agree to rounding), as do calls with
+            fewer than ``LEAN_MIN_POINTS`` points.
     """
     if not occluders:
         return free
@@ -521,7 +584,16 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
     def kernel(rows):
         return _blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows], disk_radius)
 
-    blocked = _chunked(need, kernel, chunk, points.dtype)
+    if disk_radius is None and lean_chunk and points.shape[0] >= LEAN_MIN_POINTS:
+        # The fused kernel first; the careful one only where it did not certify itself.
+        def fast_kernel(rows):
+            return _lean_blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows])
+
+        fast = compacted_map(need, fast_kernel, lean_chunk, points.dtype)
+        redo = need & jnp.isnan(fast)
+        blocked = jnp.where(redo, compacted_map(redo, kernel, chunk, points.dtype), fast)
+    else:
+        blocked = compacted_map(need, kernel, chunk, points.dtype)
     return jnp.where(umbra, 0.0, jnp.maximum(free - radiance * blocked, 0.0))
 
 
