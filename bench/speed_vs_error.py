@@ -35,7 +35,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import render  # noqa: E402
-from render import examples, shadow  # noqa: E402
+from render import examples, polygon, shadow  # noqa: E402
 from render.montecarlo import irradiance_mc  # noqa: E402
 from render.scene import QuadOccluder, box_from_corners  # noqa: E402
 
@@ -106,6 +106,20 @@ def exact_timings(scene, repeats):
     first, warm = warm_median(jax.jit(unculled), (scene, points), repeats)
     rows["exact without culling"] = {"first_call_s": first, "warm_s": warm, "points": GRID * GRID,
                                      "points_per_s": GRID * GRID / warm}
+
+    # The fused kernel's saving: every needed point through the careful kernel.
+    def careful_only(scene, points):
+        light = scene.light
+        free = polygon.polygon_irradiance(light.center, offsets, light.radiance, points, scene.receiver.normal)
+        return shadow.subtract_shadows(free, light.center, offsets, offsets, light.radiance, points,
+                                       scene.receiver.normal, scene.occluders, lean_chunk=0)
+
+    first, warm = warm_median(jax.jit(careful_only), (scene, points), repeats)
+    rows["exact, careful kernel only"] = {"first_call_s": first, "warm_s": warm, "points": GRID * GRID,
+                                          "points_per_s": GRID * GRID / warm}
+    rows["fused_vs_careful_max_abs_difference_over_max"] = float(
+        np.max(np.abs(np.asarray(jax.jit(careful_only)(scene, points)) - np.asarray(fn(scene, points))))
+        / np.max(np.abs(np.asarray(fn(scene, points)))))
     same = np.array_equal(np.asarray(fn(scene, points)),
                           np.asarray(fn(dataclasses.replace(scene, occluders=scene.occluders + unreachable_occluders()),
                                         points)))
@@ -213,7 +227,8 @@ def main() -> None:
     for name, data in results["scenes"].items():
         print(f"\n== {name}: exact estimator, {GRID}^2 grid, float64, warm median of {args.repeats}")
         print(f"{'case':34s} {'first call [s]':>15s} {'warm [ms]':>10s} {'M points/s':>11s}")
-        for label in ("unoccluded closed form", "exact", "exact without culling", "exact + 2 unreachable occluders"):
+        for label in ("unoccluded closed form", "exact", "exact, careful kernel only", "exact without culling",
+                      "exact + 2 unreachable occluders"):
             r = data["exact_grid"][label]
             print(f"{label:34s} {r['first_call_s']:15.2f} {r['warm_s'] * 1e3:10.1f} {r['points_per_s'] / 1e6:11.3f}")
         print(f"unreachable occluders leave E bitwise identical: "
