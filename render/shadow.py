@@ -451,8 +451,9 @@ def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, n
     clipped by the light's cone alone), no two occluders' cones meet (an
     intersection's fused loop compiles into a far larger program: there the
     careful kernel runs), and every edge sum certifies itself. Elsewhere
-    NaN: the caller sends those points through the careful kernel. One piece's term is compiled once and looped over
-    (the compiled program does not grow with the number of pieces).
+    NaN: the caller sends those points through the careful kernel. One
+    piece's term is compiled once and looped over (the compiled program does
+    not grow with the number of pieces).
     """
     dtype = points_t.dtype
     light_normal = poly.polygon_normal(offsets)
