@@ -20,7 +20,11 @@ jax.config.update("jax_enable_x64", True)
 # identical program load the earlier result; it is keyed by the program, the
 # compile options and the jax/jaxlib versions, so reuse cannot change a result.
 # A fresh checkout starts with an empty cache (what CI measures).
+# One cache per pytest-xdist worker: two processes writing and reading one
+# cache directory crashed a worker twice in one run (segfaults inside
+# jax's compilation_cache get_executable_and_time / put_executable_and_time).
 JAX_CACHE = Path(os.environ.get("SHADOWFIT_TEST_JAX_CACHE", Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"))
+JAX_CACHE = JAX_CACHE / os.environ.get("PYTEST_XDIST_WORKER", "main")
 jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 os.environ.setdefault("SHADOWFIT_JAX_CACHE", str(JAX_CACHE))  # a shadowfit subprocess uses it too, not ~/.cache

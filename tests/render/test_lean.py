@@ -214,11 +214,14 @@ def test_certification_refuses_what_it_cannot_vouch_for():
     differences, test above)."""
     points = grid_points(64)
 
-    def fused(scene):
+    @jax.jit
+    def kernel(scene):
         center, offsets = _light_polygon(scene.light)
         reach = jnp.ones((len(scene.occluders), points.shape[0]), bool)
-        return np.asarray(shadow._lean_blocked_kernel(center, offsets, shadow.stack_pieces(scene.occluders),
-                                                       points.T, scene.receiver.normal, reach))
+        return shadow._lean_blocked_kernel(center, offsets, shadow.stack_pieces(scene.occluders), points.T,
+                                           scene.receiver.normal, reach)
+
+    fused = lambda scene: np.asarray(kernel(scene))
 
     assert np.all(np.isnan(fused(examples.crossing_occluder())))
     assert np.all(np.isnan(fused(examples.overlapping_blockers())))
