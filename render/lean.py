@@ -24,16 +24,13 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from render._soa import dot  # a . b: works on component tuples as on (3, N) fields
+
 # A plain sum that cancels by more than this factor is refused where the
 # split sum is better conditioned (its derivative would lose accuracy).
 SPLIT_CANCELLATION = 2.0
 # Coefficients of atan(sqrt u) / sqrt u = sum_k (-u)^k / (2k + 1), as in render.polygon.
 SERIES_COEFFS = (1.0, -1.0 / 3, 1.0 / 5, -1.0 / 7, 1.0 / 9, -1.0 / 11)
-
-
-def dot(a, b):
-    """a . b of two vectors given as component tuples (or a (3,) array)."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def cross(a, b):

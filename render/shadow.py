@@ -232,8 +232,6 @@ class PieceArrays(NamedTuple):
         one_sided: (P,) bool, True for box faces.
         edges: (P, M) bool, False for the padding edges.
         owner: (P,) int, the occluder each piece belongs to (NumPy, static).
-        counts: (P,) int, each piece's own vertex count (NumPy, static).
-        sided: (P,) bool, ``one_sided`` as NumPy (static).
     """
 
     vertices: jax.Array
@@ -241,8 +239,6 @@ class PieceArrays(NamedTuple):
     one_sided: jax.Array
     edges: jax.Array
     owner: object
-    counts: object = None
-    sided: object = None
 
 
 def stack_pieces(occluders) -> PieceArrays:
@@ -262,8 +258,7 @@ def stack_pieces(occluders) -> PieceArrays:
         edges[-1][m - 1] = True  # the closing edge, last vertex (or its copy) -> first
     return PieceArrays(jnp.stack(vertices), jnp.stack([p.normal for p in pieces]),
                        jnp.asarray([p.one_sided for p in pieces]), jnp.asarray(np.stack(edges)),
-                       np.asarray(owner), np.array([p.vertices.shape[0] for p in pieces]),
-                       np.array([p.one_sided for p in pieces]))
+                       np.asarray(owner))
 
 
 def _height(m, b, p):
@@ -475,7 +470,7 @@ def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, n
         facing = -lean.dot(pieces.normals[i], rel[0])
         sign = jnp.sign(facing)
         weight = jnp.where(pieces.one_sided[i], jnp.where(facing > 0, 1.0, 0.0), sign).astype(dtype)
-        return rel, sign, weight, void
+        return rel, weight, void
 
     def clipped(rel):
         # Padding vertices repeat the last one: their edges are points, and add nothing.
@@ -489,7 +484,7 @@ def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, n
         return jnp.where(void, jnp.where(weight != 0, -0.5 * weight * total, 0.0), jnp.nan)
 
     def single(i):
-        rel, _, weight, void = setup(i)
+        rel, weight, void = setup(i)
         return jax.lax.cond(jnp.any(weight != 0), lambda: value(clipped(rel), weight, void), lambda: zeros)
 
     def summed(function, items):
