@@ -40,6 +40,7 @@ occluders that overlap as seen from some point of a chunk.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import NamedTuple
 
@@ -506,6 +507,37 @@ def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, n
     return total
 
 
+def _careful_blocked(owner, chunk, center, offsets, arrays, points, normal, reach, need):
+    """The careful kernel's blocked part of a polygon light at the points where ``need`` (else 0)."""
+    pieces = PieceArrays(*arrays, np.asarray(owner))
+    return compacted_map(need, lambda rows: _blocked_kernel(center, offsets, pieces, points[rows].T, normal,
+                                                            reach[:, rows]), chunk, points.dtype)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _fused_first(owner, chunk, lean_chunk, center, offsets, arrays, points, normal, reach, need):
+    """:func:`_careful_blocked`, computed by the fused kernel first and by the careful kernel only
+    at the points the fused kernel refuses; the same values to rounding.
+
+    Differentiated (jvp, vmap of jvp, grad), the careful kernel computes values and derivatives
+    at every needed point: the fused kernel is a forward-only acceleration. Its own tangents ran
+    100 to 1000 times slower than the careful kernel's (measured: 13 s against 0.04 s for one
+    directional derivative at 8281 points of the rotated-blocker scene), and its compilation
+    doubled that of every differentiated program.
+    """
+    pieces = PieceArrays(*arrays, np.asarray(owner))
+    fast = compacted_map(need, lambda rows: _lean_blocked_kernel(center, offsets, pieces, points[rows].T, normal,
+                                                                 reach[:, rows]), lean_chunk, points.dtype)
+    redo = need & jnp.isnan(fast)
+    careful = _careful_blocked(owner, chunk, center, offsets, arrays, points, normal, reach, redo)
+    return jnp.where(redo, careful, fast)
+
+
+@_fused_first.defjvp
+def _fused_first_jvp(owner, chunk, lean_chunk, primals, tangents):
+    return jax.jvp(functools.partial(_careful_blocked, owner, chunk), primals, tangents)
+
+
 def occluded_polygon_irradiance(center, offsets, radiance, points, normal, occluders, chunk=CHUNK, cull=True):
     """Irradiance E [W/m^2] from a uniform convex polygon light with opaque occluders.
 
@@ -581,13 +613,9 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
         return _blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows], disk_radius)
 
     if disk_radius is None and lean_chunk and points.shape[0] >= LEAN_MIN_POINTS:
-        # The fused kernel first; the careful one only where it did not certify itself.
-        def fast_kernel(rows):
-            return _lean_blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows])
-
-        fast = compacted_map(need, fast_kernel, lean_chunk, points.dtype)
-        redo = need & jnp.isnan(fast)
-        blocked = jnp.where(redo, compacted_map(redo, kernel, chunk, points.dtype), fast)
+        arrays = (pieces.vertices, pieces.normals, pieces.one_sided, pieces.edges)
+        blocked = _fused_first(tuple(int(k) for k in pieces.owner), chunk, lean_chunk,
+                               center, offsets, arrays, points, normal, reach, need)
     else:
         blocked = compacted_map(need, kernel, chunk, points.dtype)
     return jnp.where(umbra, 0.0, jnp.maximum(free - radiance * blocked, 0.0))

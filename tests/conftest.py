@@ -6,6 +6,7 @@ array. Library code never does this (see the style guide:
 the dtype follows the inputs); float32 tests pass float32 inputs explicitly.
 """
 
+import gc
 import os
 from pathlib import Path
 
@@ -14,21 +15,21 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-# Most of the suite's time is XLA compilation, and many tests compile the same
-# programs (the same renderer on the same shapes, in both pytest-xdist
-# workers). JAX's persistent compilation cache lets a later compile of an
-# identical program load the earlier result; it is keyed by the program, the
-# compile options and the jax/jaxlib versions, so reuse cannot change a result.
-# A fresh checkout starts with an empty cache (what CI measures).
-# One cache per pytest-xdist worker: two processes writing and reading one
-# cache directory crashed a worker twice in one run (segfaults inside
-# jax's compilation_cache get_executable_and_time / put_executable_and_time).
-JAX_CACHE = Path(os.environ.get("SHADOWFIT_TEST_JAX_CACHE", Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"))
-JAX_CACHE = JAX_CACHE / os.environ.get("PYTEST_XDIST_WORKER", "main")
-jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-os.environ.setdefault("SHADOWFIT_JAX_CACHE", str(JAX_CACHE))  # a shadowfit subprocess uses it too, not ~/.cache
-
+# JAX's persistent compilation cache is off in the suite unless SHADOWFIT_TEST_JAX_CACHE names a
+# directory (one cache per pytest-xdist worker inside it). Loading a cached CPU executable crashed
+# a worker with a segfault inside XLA's deserialisation (jax 0.10.2,
+# compilation_cache.get_executable_and_time -> backend.deserialize_executable) three times in
+# three cold runs, once with a cache per worker, so CI and a plain `make test` compile everything
+# afresh. A shadowfit command run by a test gets no cache either (SHADOWFIT_JAX_CACHE=off), unless
+# the test sets one itself.
+_TEST_CACHE = os.environ.get("SHADOWFIT_TEST_JAX_CACHE", "").strip()
+if _TEST_CACHE:
+    JAX_CACHE = Path(_TEST_CACHE).expanduser() / os.environ.get("PYTEST_XDIST_WORKER", "main")
+    jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    os.environ.setdefault("SHADOWFIT_JAX_CACHE", str(JAX_CACHE))
+else:
+    os.environ.setdefault("SHADOWFIT_JAX_CACHE", "off")
 
 @pytest.fixture(autouse=True, scope="session")
 def _x64_enabled():
@@ -37,6 +38,40 @@ def _x64_enabled():
     yield
     assert jax.config.jax_enable_x64, "jax_enable_x64 was turned off during the test session"
 
+
+
+# Every compiled XLA CPU executable holds a few memory mappings (its code and data sections) for as
+# long as JAX's caches keep it, and a pytest-xdist worker compiles thousands of programs. Near the
+# kernel's limit on mappings per process (vm.max_map_count, 65530 by default) an mmap inside XLA's
+# compiler fails and the worker dies with a segfault (seen in compilation and in loading a cached
+# executable, late in cold runs, in both workers; the file passes when rerun alone). After each
+# test, a worker whose mapping count passed a quarter of the limit drops JAX's caches: the tests
+# after it recompile what they need, and nothing else changes.
+def _mapping_limit() -> int:
+    try:
+        return int(Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
+        return 65530
+
+
+MAPPING_BUDGET = _mapping_limit() // 4
+
+
+def _mapping_count() -> int | None:
+    try:
+        with open("/proc/self/maps", "rb") as maps:
+            return sum(1 for _ in maps)
+    except OSError:  # not Linux: nothing to watch
+        return None
+
+
+@pytest.fixture(autouse=True)
+def _bounded_memory_mappings():
+    yield
+    count = _mapping_count()
+    if count is not None and count > MAPPING_BUDGET:
+        jax.clear_caches()
+        gc.collect()
 
 # The suite runs in two processes, whole files each (pytest-xdist --dist loadfile), handed out in
 # collection order. A long file collected last runs alone at the end, so the longest files (most of

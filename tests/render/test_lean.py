@@ -2,9 +2,10 @@
 
 The unoccluded polygon and the shadow kernel each run a fused, self-certifying
 edge sum first and the careful form only where it does not certify itself.
-These tests check, at call sizes where the fast path runs: values and
-forward-mode derivatives equal the careful path's to rounding (float64 and
-float32), the shadow agrees with an independent reference (the blocked part of
+These tests check, at call sizes where the fast path runs: values equal the
+careful path's to rounding (float64 and float32), derivatives (computed by
+the careful kernel under differentiation: the fused kernel is forward-only)
+agree with central differences and are finite in float32, the shadow agrees with an independent reference (the blocked part of
 the light clipped in NumPy, both parts summed by Lambert's formula in mpmath),
 and the certification refuses the configurations it cannot vouch for.
 """
@@ -83,7 +84,8 @@ def _random_tangent(scene, seed):
 def test_fused_shadow_equals_careful_kernel_and_central_differences(name):
     """float64 on a 16384-point grid: E within 1e-13 of the careful kernel's
     (of the largest E), and a random directional derivative over every scene
-    leaf within 1e-6 of float64 central differences (of the largest)."""
+    leaf (through the default path's custom jvp) within 1e-6 of float64
+    central differences (of the largest)."""
     scene = SCENES[name]()
     points = grid_points()
     fast, careful = np.asarray(_fast(scene, points)), np.asarray(_careful(scene, points))
