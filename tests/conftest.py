@@ -16,12 +16,10 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 # JAX's persistent compilation cache is off in the suite unless SHADOWFIT_TEST_JAX_CACHE names a
-# directory (one cache per pytest-xdist worker inside it). Loading a cached CPU executable crashed
-# a worker with a segfault inside XLA's deserialisation (jax 0.10.2,
-# compilation_cache.get_executable_and_time -> backend.deserialize_executable) three times in
-# three cold runs, once with a cache per worker, so CI and a plain `make test` compile everything
-# afresh. A shadowfit command run by a test gets no cache either (SHADOWFIT_JAX_CACHE=off), unless
-# the test sets one itself.
+# directory (one cache per pytest-xdist worker inside it): CI runs cold anyway. The worker crashes
+# once blamed on the cache (segfaults while loading a cached executable) were the memory-mapping
+# limit below: they happened with the cache off too. A shadowfit command run by a test gets no
+# cache either (SHADOWFIT_JAX_CACHE=off), unless the test sets one itself.
 _TEST_CACHE = os.environ.get("SHADOWFIT_TEST_JAX_CACHE", "").strip()
 if _TEST_CACHE:
     JAX_CACHE = Path(_TEST_CACHE).expanduser() / os.environ.get("PYTEST_XDIST_WORKER", "main")
