@@ -5,10 +5,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from render.boundary_derivative import rect_unit_irradiance
 from render.disk import disk_irradiance
 from render.point import point_irradiance
 from render.shadow import occluded_polygon_irradiance, point_light_visibility, subtract_shadows
-from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, albedo_at, rectangle_corners
+from render.scene import DiskLight, PointLight, PolygonLight, RectLight, Scene, albedo_at
 
 
 # Sides of the regular polygon that stands in for a disk light's shadow when that
@@ -43,8 +44,8 @@ def irradiance(scene: Scene, points, disk_shadow_sides: int | None = None) -> jn
     light = scene.light
     occluders = tuple(scene.occluders)
     if isinstance(light, RectLight):
-        offsets = rectangle_corners(jnp.zeros_like(light.center), light.normal, light.u_axis, light.size)
-        e = occluded_polygon_irradiance(light.center, offsets, light.radiance, flat, normal, occluders)
+        e = light.radiance * rect_unit_irradiance(light.center, light.normal, light.u_axis, light.size, flat, normal,
+                                                  occluders)
     elif isinstance(light, PolygonLight):
         centroid = jnp.mean(light.vertices, axis=0)
         e = occluded_polygon_irradiance(centroid, light.vertices - centroid, light.radiance, flat, normal, occluders)
