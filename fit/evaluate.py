@@ -323,17 +323,23 @@ class PoseByPose:
     def radiance(self, theta, everything: bool = True) -> dict:
         """pose -> L (N,) [W/(m^2 sr)], float64 (``everything=False``: only the weighted values, 0 elsewhere)."""
         key = np.asarray(theta, np.float64).tobytes() if everything else None
-        if key is not None and key in self.memo:
-            return self.memo[key]
+        known = self.memo.get(key, {}) if key is not None else {}
         out = {}
         for k, p in enumerate(self._poses):
-            out[p] = self._seen(theta, p, everything, tangents=False)[0]
+            out[p] = known[p] if p in known else self._seen(theta, p, everything, tangents=False)[0]
             self._report(k)
         if key is not None:
+            for p, value in out.items():
+                self._remember(key, p, value)
+        return out
+
+    def _remember(self, key: bytes, p: int, value) -> None:
+        """Keep pose p's radiance of every value at the theta of ``key`` (the last MEMO_SIZE thetas)."""
+        if key not in self.memo:
             while len(self.memo) >= MEMO_SIZE:
                 self.memo.pop(next(iter(self.memo)))
-            self.memo[key] = out
-        return out
+            self.memo[key] = {}
+        self.memo[key][p] = value
 
     def predicted(self, theta) -> np.ndarray:
         """Predicted black-subtracted DN of every value and frame, masked ones too, (F, N)."""
@@ -361,7 +367,10 @@ class PoseByPose:
     def pose_normal_equations(self, theta, p: int):
         """Pose p's share of :meth:`normal_equations`: (J_p^T J_p (P, P), J_p^T r_p (P,), its frames'
         residuals (F_p, N)), float64."""
-        value, derivative = self._seen(theta, p, everything=False, tangents=True)
+        # every value, masked ones too (a few more than the residuals need): the prediction at this
+        # theta, which the outlier test and the reweighting ask for next, is then known
+        value, derivative = self._seen(theta, p, everything=True, tangents=True)
+        self._remember(np.asarray(theta, np.float64).tobytes(), p, value)
         frames = self._frames[p]
         scale = self._scale[frames]
         residuals = self._whitened_signal[frames] - scale * value
