@@ -25,7 +25,10 @@ def irradiance(scene: Scene, points, disk_shadow_sides: int | None = None) -> jn
     Polygonal lights (rectangles, convex polygons) with opaque convex
     occluders are exact (see :mod:`render.shadow`); a point light's hard
     shadow is exact; a disk light's shadow is exact too, its occluded part
-    cut to the circle in closed form (:mod:`render.disk_shadow`).
+    cut to the circle in closed form (:mod:`render.disk_shadow`). A
+    rectangle light's derivative in its size alone (as fits take it) is the
+    boundary integral of :mod:`render.boundary_derivative`; every other
+    derivative is the clipping kernel's.
 
     Args:
         scene: the scene; its receiver's normal orients every point.
