@@ -17,9 +17,7 @@ import dataclasses
 import json
 import os
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,6 +32,7 @@ import numpy as np  # noqa: E402
 import render  # noqa: E402
 from render import examples, shadow  # noqa: E402
 from render.scene import rectangle_corners  # noqa: E402
+from bench.speed_vs_error import warm_median  # noqa: E402
 
 
 def clipping_kernel(scene, points):
@@ -56,15 +55,9 @@ def jacobian(function):
 
 
 def timed(fn, args, repeats):
-    start = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
-    return out, first, statistics.median(times)
+    """(output, compile-and-first-run seconds, median warm seconds)."""
+    first, warm = warm_median(fn, args, repeats)
+    return fn(*args), first, warm
 
 
 def main() -> int:
