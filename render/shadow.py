@@ -29,13 +29,17 @@ intersections that no point of the chunk can see. For a polygon light a
 fused kernel (:mod:`render.lean`, one piece clipped by the light's cone in
 one loop over the points) runs first and certifies each point's result;
 the careful kernel runs only on the points it refuses (occluders crossing
-the light's plane or the horizon, points where two occluders' cones meet,
-edge sums the careful kernel would split). A scene without
+the light's plane or the horizon, edge sums the careful kernel would
+split). Points where two occluders' cones can meet go to the boundary-arc
+kernel (:mod:`render.arc_shadow`: the blocked part's boundary from
+intervals along the edges, no inclusion-exclusion), and to the careful
+kernel only where it refuses them. A scene without
 occluders runs the unoccluded renderer alone, and a point that no occluder
 reaches gets exactly the unoccluded value.
 
-The union of more than one occluder costs 2^m - 1 intersection terms for m
-occluders that overlap as seen from some point of a chunk.
+In the careful kernel the union of more than one occluder costs 2^m - 1
+intersection terms for m occluders that overlap as seen from some point of
+a chunk.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from render import lean
+from render.arc_shadow import blocked_arc_kernel
 from render import polygon as poly
 from render import raytrace
 from render.disk_shadow import blocked_disk_value
@@ -61,6 +66,10 @@ CHUNK = 512
 # Points per chunk of the fused clipping kernel (render.lean), tried first:
 # large, so that XLA spreads each loop over the CPU's threads.
 LEAN_CHUNK = 32768
+# Points per chunk of the boundary-arc kernel (render.arc_shadow), run where two
+# occluders' cones can meet; False leaves those points to the careful kernel.
+ARC_CHUNK = 8192
+ARC_KERNEL = True
 # The fused kernel is compiled only for calls with at least this many
 # points (it adds seconds of compilation, which small calls do not repay).
 LEAN_MIN_POINTS = 8192
@@ -446,8 +455,8 @@ def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, n
     above the point's horizon (those clips are then void: a piece is
     clipped by the light's cone alone), no two occluders' cones meet (an
     intersection's fused loop compiles into a far larger program: there the
-    careful kernel runs), and every edge sum certifies itself. Elsewhere
-    NaN: the caller sends those points through the careful kernel. One
+    boundary-arc kernel runs, then the careful one), and every edge sum
+    certifies itself. Elsewhere NaN: the caller sends those points on. One
     piece's term is compiled once and looped over (the compiled program does
     not grow with the number of pieces).
     """
@@ -501,7 +510,7 @@ def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, n
             seen_by = jnp.all(reach[np.array(subset)], axis=0)
             if size == 1:
                 term = lambda subset=subset: summed(single, np.flatnonzero(owner == subset[0]))
-            else:  # two cones meet: the careful kernel (fused, an intersection compiles into a far larger loop)
+            else:  # two cones meet: render.arc_shadow, then the careful kernel (see _fused_first)
                 term = lambda seen_by=seen_by: jnp.where(seen_by, jnp.nan, 0.0).astype(dtype)
             total = total + jax.lax.cond(jnp.any(seen_by), term, lambda: zeros)
     return total
@@ -516,8 +525,9 @@ def _careful_blocked(owner, chunk, center, offsets, arrays, points, normal, reac
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _fused_first(owner, chunk, lean_chunk, center, offsets, arrays, points, normal, reach, need):
-    """:func:`_careful_blocked`, computed by the fused kernel first and by the careful kernel only
-    at the points the fused kernel refuses; the same values to rounding.
+    """:func:`_careful_blocked`, computed by the fused kernel first, then where two occluders'
+    cones can meet by the boundary-arc kernel (:mod:`render.arc_shadow`, if ``ARC_KERNEL``), and
+    by the careful kernel only at the points both refuse; the same values to rounding.
 
     Differentiated (jvp, vmap of jvp, grad), the careful kernel computes values and derivatives
     at every needed point: the fused kernel is a forward-only acceleration. Its own tangents ran
@@ -529,6 +539,13 @@ def _fused_first(owner, chunk, lean_chunk, center, offsets, arrays, points, norm
     fast = compacted_map(need, lambda rows: _lean_blocked_kernel(center, offsets, pieces, points[rows].T, normal,
                                                                  reach[:, rows]), lean_chunk, points.dtype)
     redo = need & jnp.isnan(fast)
+    if ARC_KERNEL and reach.shape[0] > 1:
+        # Where two occluders' cones can meet, the boundary-arc kernel (no inclusion-exclusion).
+        meet = redo & (jnp.sum(reach, axis=0) > 1)
+        arcs = compacted_map(meet, lambda rows: blocked_arc_kernel(center, offsets, pieces, points[rows].T, normal,
+                                                                   reach[:, rows]), ARC_CHUNK, points.dtype)
+        fast = jnp.where(meet, arcs, fast)
+        redo = need & jnp.isnan(fast)
     careful = _careful_blocked(owner, chunk, center, offsets, arrays, points, normal, reach, redo)
     return jnp.where(redo, careful, fast)
 
