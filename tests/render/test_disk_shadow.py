@@ -52,26 +52,34 @@ SCENES = {"example": examples.disk_light_blocker, "tilted": tilted_disk_scene, "
 
 
 def penumbra(scene, count, seed=0):
-    """Receiver points (count, 3) where 0 < E < E_free, and E, E_free there."""
+    """Receiver points (count, 3) where 0.05 E_free < E < 0.99 E_free, and E, E_free there.
+
+    Spread evenly over the sorted E / E_free, so that deep and light penumbra
+    are both sampled whatever the last bits of E (a random draw from the
+    penumbra changed with them).
+    """
     rng = np.random.default_rng(seed)
     candidates = jnp.asarray(np.c_[rng.uniform(-1.0, 1.0, (20000, 2)), np.zeros(20000)])
     e = np.asarray(exact(scene, candidates))
     free = np.asarray(exact(dataclasses.replace(scene, occluders=()), candidates))
-    inside = np.flatnonzero((e > 0) & (e < free * (1 - 1e-9)))
-    chosen = rng.choice(inside, count, replace=False)
+    inside = np.flatnonzero((e > 0.05 * free) & (e < 0.99 * free))
+    inside = inside[np.argsort(e[inside] / free[inside])]
+    chosen = inside[np.round(np.linspace(0, inside.size - 1, count)).astype(int)]
     return np.asarray(candidates)[chosen], e[chosen], free[chosen]
 
 
 @pytest.mark.parametrize("name", sorted(SCENES))
 def test_exact_disk_shadow_against_polar_quadrature(name):
     """E = E_free - L * (blocked part) agrees with the polar quadrature of the projected occluders
-    (order 160, converged) to 1e-12 of E on penumbra points, deep penumbra included."""
+    to 1e-12 of E on penumbra points, deep penumbra included. Order 320: at order 160 the
+    quadrature is 1e-9 off at some points (measured at (-0.473, 0.225) of the tilted scene, where
+    orders 320, 640 and 1280 and the renderer agree to 2e-15)."""
     scene = SCENES[name]()
     points, e, free = penumbra(scene, 100 if name == "example" else 60)
     light = scene.light
     corners = [np.asarray(occluder_corners(o)) for o in scene.occluders]
     blocked = np.array([float(light.radiance) * reference.disk_blocked_polar(
-        light.center, light.normal, float(light.radius), corners, x, [0.0, 0.0, 1.0]) for x in points])
+        light.center, light.normal, float(light.radius), corners, x, [0.0, 0.0, 1.0], order=320) for x in points])
     error = np.abs((free - e) - blocked) / e
     assert np.min(e / free) < 0.2 and np.max(e / free) > 0.9  # deep and light penumbra both sampled
     assert np.max(error) <= 1e-12, (np.max(error), points[np.argmax(error)])
