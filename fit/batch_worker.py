@@ -85,12 +85,14 @@ def prepare_worker() -> None:
 
 def fit_programs_compiled() -> int:
     """How many specialisations of the fit's compiled programs this process holds: the chunk
-    programs of :mod:`fit.evaluate` (one radiance and one tangents program per structure) and the
+    programs of :mod:`fit.evaluate` (per structure one radiance and one tangents program, and with
+    the footprint model its geometry program) and the
     whole-program residuals of jaxopt's solvers (:mod:`fit.fitter`). It grows by one per program
     traced and compiled, and never for a program served from memory."""
     from fit import evaluate, fitter
 
-    count = sum(program._cache_size() for pair in evaluate._PROGRAMS.values() for program in pair)
+    count = sum(program._cache_size() for entry in evaluate._PROGRAMS.values() for program in entry
+                if program is not None)
     return count + sum(entry[0]._cache_size() for entry in fitter._COMPILED.values())
 
 

@@ -21,6 +21,13 @@ rendering runs in chunks of CHUNK values through one compiled program per fit
 structure, shared by every pose (the poses' scenes are its arguments), every
 chunk and every capture size or binning: a capture of another shape compiles
 nothing new. The contraction runs in float64 in NumPy, also for a float32 model.
+
+Of the footprint model, only the irradiance at the footprints' nodes depends on
+theta (the light and the albedo): the camera rays, the nodes' receiver points
+and the coverage of patches and silhouettes are computed once per pose
+(:meth:`PoseByPose.pose_geometry`, :func:`render.measurement.footprint_geometry`),
+and every evaluation renders the irradiance and its tangents at those points
+only.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ import numpy as np
 
 from fit import model
 from render import psf
+from render.measurement import FootprintGeometry, footprint_geometry, footprint_radiance_from
 
 CHUNK = 2048  # values per call of a compiled chunk program: every capture size runs the same programs
 CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of this resolution (see canonical_view)
@@ -67,26 +75,47 @@ def canonical_view(camera, homography=None, dtype=jnp.float64):
 
 
 def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Measurement):
-    """(radiance, tangents), jitted, of one chunk of CHUNK values of one pose:
-    ``radiance(theta, scene, base_center, camera, x, y, st, homography, width_px, shape)`` -> L (CHUNK,) and
-    ``tangents(...)`` -> (L, dL/dtheta (CHUNK, P)), before any PSF. Compiled once per structure (the
-    free parameters, the pixel mapping, the measurement kind and node order; and the scene's pytree
-    structure, its dtype), shared by every pose, every chunk and every capture size and binning.
-    ``shape``: None, or the footprints' shapes (CHUNK, 2, 2) of a distorting lens (another
-    structure: compiled apart)."""
+    """(geometry, radiance, tangents), jitted, of one chunk of CHUNK values of one pose, compiled
+    once per structure (the free parameters, the pixel mapping, the measurement kind and node
+    order; and the scene's pytree structure, its dtype), shared by every pose, every chunk and every
+    capture size and binning.
+
+    The footprint model splits in two (:func:`render.measurement.footprint_geometry`): what does
+    not depend on theta (the nodes' receiver points, the coefficients that turn their irradiance and
+    the albedos into the footprint mean: the camera rays, the patches' and silhouettes' coverage),
+    ``geometry(scene, camera, x, y, st, homography, width_px, shape)`` -> (points, coefficients),
+    computed once per pose; and the rest, per evaluation: ``radiance(theta, scene, base_center,
+    points, coefficients)`` -> L (CHUNK,) and ``tangents(...)`` -> (L, dL/dtheta (CHUNK, P)), before
+    any PSF, which render only the irradiance at the nodes. ``shape``: None, or the footprints'
+    shapes (CHUNK, 2, 2) of a distorting lens (another structure: compiled apart).
+
+    The centre model has no geometry program (None): ``radiance(theta, scene, base_center, camera,
+    x, y, st, homography, width_px)`` renders the values' rays themselves.
+
+    The free parameters are the light's (emission, size, radius, position) and the receiver's
+    albedo (:func:`fit.model.apply`): nothing the geometry depends on."""
     key = (layout.names, tuple(sorted((k, (s.start, s.stop)) for k, s in layout.slices.items())), layout.point,
            mapping, measurement.kind, measurement.order)
     if key not in _PROGRAMS:
-        def radiance(theta, scene, base_center, camera, x, y, st, homography, width_px, shape=None):
-            theta = theta.astype(x.dtype)  # the solver's float64 theta in a float32 model
-            fitted = model.apply(theta, layout, scene, base_center)
+        footprint = measurement.kind == "footprint"
+
+        def view(fitted, per_value):
+            """The radiance the chunk's values see in the fitted scene."""
+            if footprint:
+                points, coefficients = per_value
+                return footprint_radiance_from(FootprintGeometry(points, coefficients, None), fitted)
+            camera, x, y, st, homography, width_px = per_value
             return model.value_radiance(fitted, camera, x, y, st, homography, mapping, measurement.kind,
-                                        measurement.order, width_px, shape)
+                                        measurement.order, width_px)
+
+        def radiance(theta, scene, base_center, *per_value):
+            theta = theta.astype(base_center.dtype)  # the solver's float64 theta in a float32 model
+            return view(model.apply(theta, layout, scene, base_center), per_value)
 
         emission, albedo, geometric = linear_columns(layout)
 
-        def tangents(theta, scene, base_center, camera, x, y, st, homography, width_px, shape=None):
-            theta = theta.astype(x.dtype)
+        def tangents(theta, scene, base_center, *per_value):
+            theta = theta.astype(base_center.dtype)
 
             def seen(t):  # (L, B): B = L with the receiver's albedo 1 and its patches' 0 (dL / d rho)
                 fitted = model.apply(t, layout, scene, base_center)
@@ -96,9 +125,7 @@ def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Mea
 
                 def with_albedos(rho, patch_rho):
                     painted = dataclasses.replace(receiver, albedo=rho, patch_albedos=patch_rho)
-                    return model.value_radiance(dataclasses.replace(fitted, receiver=painted), camera, x, y, st,
-                                                homography, mapping, measurement.kind, measurement.order, width_px,
-                                                shape)
+                    return view(dataclasses.replace(fitted, receiver=painted), per_value)
 
                 # the irradiance does not depend on the albedos: vmap leaves it unbatched (computed once)
                 return jax.vmap(with_albedos)(albedos, patches)
@@ -120,7 +147,15 @@ def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Mea
                 columns[albedo] = value[1] * (rho * (1.0 - rho))
             return value[0], jnp.stack(columns, axis=1)
 
-        _PROGRAMS[key] = (jax.jit(radiance), jax.jit(tangents))
+        geometry = None
+        if footprint:
+            def geometry(scene, camera, x, y, homography, width_px, shape=None):
+                g = footprint_geometry(scene, camera, x, y, width_px, measurement.order,
+                                       None if mapping == "camera" else homography, shape)
+                return g.points, g.coefficients
+
+            geometry = jax.jit(geometry)
+        _PROGRAMS[key] = (geometry, jax.jit(radiance), jax.jit(tangents))
     return _PROGRAMS[key]
 
 
@@ -227,7 +262,8 @@ class PoseByPose:
     memo: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
-        self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
+        self._geometry, self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
+        self._geometries = {}  # pose -> its values' footprint geometry (points, coefficients), NumPy
         self._camera, self._shift, _ = canonical_view(self.camera, dtype=self.data.x.dtype)
         self._poses = sorted(set(self.frame_pose))
         self._frames = {p: [f for f, q in enumerate(self.frame_pose) if q == p] for p in self._poses}
@@ -266,7 +302,9 @@ class PoseByPose:
     def reweighted(self, weight) -> "PoseByPose":
         """The same problem with other weights 1 / sigma (F, N)."""
         data = dataclasses.replace(self.data, weight=jnp.asarray(weight, self.data.weight.dtype))
-        return dataclasses.replace(self, data=data)
+        other = dataclasses.replace(self, data=data)
+        other._geometries = self._geometries  # the geometry does not depend on the weights either
+        return other
 
     def _inputs(self, p: int, index) -> tuple:
         """Per-value inputs (x, y, receiver (s, t)[, footprint shape]) of the values ``index`` of pose
@@ -284,15 +322,41 @@ class PoseByPose:
         return inputs
 
     def _pose_call(self, program, theta, p: int, index):
-        homography = self._homography[p]
-        width = jnp.asarray(self.measurement.width_px, self._dtype)
         theta = jnp.asarray(theta)
+        scene = self.scenes[p]
+        if self._geometry is None:  # the centre model: the values' rays
+            homography = self._homography[p]
+            width = jnp.asarray(self.measurement.width_px, self._dtype)
 
-        def call(x, y, st, shape=None):
-            return program(theta, self.scenes[p], self.base_center, self._camera, jnp.asarray(x), jnp.asarray(y),
-                           jnp.asarray(st), homography, width, None if shape is None else jnp.asarray(shape))
+            def call(x, y, st):
+                return program(theta, scene, self.base_center, self._camera, jnp.asarray(x), jnp.asarray(y),
+                               jnp.asarray(st), homography, width)
 
-        return by_chunks(call, index.size, self._inputs(p, index))
+            return by_chunks(call, index.size, self._inputs(p, index)[:3])
+        points, coefficients = self.pose_geometry(p)
+
+        def call(points, coefficients):
+            return program(theta, scene, self.base_center, jnp.asarray(points), jnp.asarray(coefficients))
+
+        return by_chunks(call, index.size, (points[index], coefficients[index]))
+
+    def pose_geometry(self, p: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (M, n, n, 3) [m], coefficients (M, S, n, n) [1/sr]) of every value of pose p (with a
+        PSF, of its padded grid): the footprint model's part that theta does not change
+        (:func:`render.measurement.footprint_geometry`), computed on first use and kept (also by
+        the problem's reweighted copies)."""
+        if p not in self._geometries:
+            homography = self._homography[p]
+            width = jnp.asarray(self.measurement.width_px, self._dtype)
+            scene = self.scenes[p]
+
+            def call(x, y, st, shape=None):
+                return self._geometry(scene, self._camera, jnp.asarray(x), jnp.asarray(y), homography, width,
+                                      None if shape is None else jnp.asarray(shape))
+
+            everything = np.arange(self._coordinates[0].size)
+            self._geometries[p] = by_chunks(call, everything.size, self._inputs(p, everything))
+        return self._geometries[p]
 
     def _seen(self, theta, p: int, everything: bool, tangents: bool):
         """(L (N,), dL (N, P) or None) of pose p, float64: the PSF applied; values not rendered are 0."""

@@ -21,7 +21,8 @@ from render.irradiance import (
 )
 from render.montecarlo import irradiance_mc, irradiance_mc_with_error
 from render.coverage import square_overlap
-from render.measurement import footprint_radiance, pixel_radiance, shadow_kink_in_footprint
+from render.measurement import (FootprintGeometry, footprint_geometry, footprint_radiance, footprint_radiance_from,
+                                pixel_radiance, shadow_kink_in_footprint)
 from render.psf import gaussian_psf, psf_radius_px
 from render.raytrace import segment_visible, visible
 from render.sensor import Sensor
@@ -52,6 +53,7 @@ __all__ = [
     "rect_vertices", "rectangle_corners",
     "irradiance_mc", "irradiance_mc_with_error", "visible", "segment_visible",
     "PinholeCamera", "look_at", "Sensor", "pixel_radiance", "footprint_radiance", "shadow_kink_in_footprint",
+    "FootprintGeometry", "footprint_geometry", "footprint_radiance_from",
     "square_overlap",
     "gaussian_psf", "psf_radius_px",
 ]

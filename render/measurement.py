@@ -25,6 +25,8 @@ and :mod:`fit`, which fits the scene to measured frames through it.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -252,6 +254,23 @@ def _silhouette_coverage(occluder, camera, receiver: Receiver, center, half, inv
     return area, moment, exact, beyond, _to_square_frame(jnp.where(exact, vertices_px, 0.0), center, inverse)
 
 
+class FootprintGeometry(NamedTuple):
+    """The part of the footprint model that depends only on the camera, the receiver's geometry and
+    the occluders (:func:`footprint_geometry`), for footprints of shape (...):
+
+    Attributes:
+        points: (..., n, n, 3) [m]: the receiver points of the n x n Gauss-Legendre nodes (the
+            receiver's origin where a ray misses: a finite stand-in whose weight is 0).
+        coefficients: (..., S, n, n) [1/sr]: the weight of node (i, j)'s irradiance per albedo slot,
+            slot 0 the receiver's albedo, slot 1 + k patch k's.
+        valid: (...) bool: where the exact treatment applies (see :func:`footprint_radiance`).
+    """
+
+    points: Array
+    coefficients: Array
+    valid: Array
+
+
 def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0, order: int = FOOTPRINT_ORDER,
                        receiver_from_pixel=None, footprint_shape=None) -> tuple[Array, Array]:
     """Radiance averaged over square pixel footprints [W/(m^2 sr)], and where that average is exact.
@@ -323,6 +342,12 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
       touching the plane from the camera's side (a box standing on it) is
       exact.
 
+    Everything but the irradiance at the nodes is linear in it and in the
+    albedos and depends only on the camera, the receiver's geometry and the
+    occluders: the function is :func:`footprint_radiance_from` of
+    :func:`footprint_geometry`, and a caller that varies only the light or
+    the albedos (a fit) can compute the geometry once.
+
     Args:
         scene: the scene (the light is assumed out of the view, as in
             :func:`pixel_radiance`).
@@ -359,10 +384,29 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
         ValueError: if ``order`` is not an int >= 1, or if both ``camera``
             and ``receiver_from_pixel`` are None.
     """
+    geometry = footprint_geometry(scene, camera, x, y, width_px, order, receiver_from_pixel, footprint_shape,
+                                  caller="footprint_radiance")
+    return footprint_radiance_from(geometry, scene), geometry.valid
+
+
+def footprint_geometry(scene: Scene, camera: PinholeCamera | None, x, y, width_px=1.0, order: int = FOOTPRINT_ORDER,
+                       receiver_from_pixel=None, footprint_shape=None, caller: str = "footprint_geometry"
+                       ) -> FootprintGeometry:
+    """Everything :func:`footprint_radiance` computes that does not depend on the light or the
+    albedos: the nodes' receiver points, the weights that turn the nodes' irradiance and the
+    albedos into the footprint mean, and where it is exact. Arguments as for
+    :func:`footprint_radiance` (the scene's light and albedos are not used); the result feeds
+    :func:`footprint_radiance_from`. The footprint mean is linear in the node irradiances E_ij
+    (the node mean, the linear model at each region's centroid, the fallback node average) and
+    in the albedos (each region's albedo is the receiver's or one patch's), so
+
+        L = sum over s, i, j of alpha_s C[s, i, j] E(p_ij),
+
+    alpha = (receiver albedo, patch albedos...), C the coefficients [1/sr]."""
     if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or order < 1:
-        raise ValueError(f"footprint_radiance: order must be an int >= 1, got {order!r}")
+        raise ValueError(f"{caller}: order must be an int >= 1, got {order!r}")
     receiver = scene.receiver
-    dtype, x, y = _footprint_centres("footprint_radiance", scene, camera, x, y, receiver_from_pixel)
+    dtype, x, y = _footprint_centres(caller, scene, camera, x, y, receiver_from_pixel)
     shape = x.shape
     width = jnp.broadcast_to(jnp.asarray(width_px, dtype), shape).reshape(-1)
     shape_a, shape_inverse = _shape_matrices(footprint_shape, dtype, shape)
@@ -396,29 +440,31 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     points = jnp.where(usable[..., None], points, receiver.origin)  # finite stand-in where a ray misses
     st = jnp.where(usable[..., None], st, 0.0)
 
-    # The smooth factor: mean and gradient [W/m^2/px] of E over the nodes.
-    e = irradiance(scene, points)  # (N, n, n)
-    e_mean = jnp.sum(weights * e, axis=(-2, -1))
+    # The smooth factor. The footprint mean of E (sum w E over the nodes) and its linear model at
+    # a point c (that mean plus the weighted least-squares gradient [W/m^2/px] of E over the nodes
+    # times (c - centre)) are both linear in the node values E_ij: they are kept as node weights.
     second_moment = float(np.sum(node_weights * (nodes - 0.5) ** 2))  # of d, times w^2 in px^2
-    if second_moment > 0:
-        scale = 1.0 / (second_moment * width)
-        gradient = jnp.stack([jnp.sum(weights * d[:, None] * e, axis=(-2, -1)) * scale,
-                              jnp.sum(weights * d[None, :] * e, axis=(-2, -1)) * scale], axis=-1)
-    else:
-        gradient = jnp.zeros_like(center)
+    node_shape = x.shape + weights.shape  # (N, n, n)
 
-    def linear_mean(centroid):
-        """The linear model of E at a region's centroid [W/m^2]."""
-        return e_mean + jnp.sum(gradient * (centroid - center), axis=-1)
+    def linear_weights(centroid):
+        """(N, n, n): the node weights of the linear model of E at a region's centroid (N, 2) [px]."""
+        if second_moment == 0:  # one node: no gradient
+            return jnp.broadcast_to(weights, node_shape)
+        shift = (centroid - center) / (second_moment * width)[:, None]
+        return weights * (1.0 + shift[:, 0, None, None] * d[None, :, None] + shift[:, 1, None, None] * d[None, None, :])
+
+    # Albedos as slots: every albedo below is a one-hot vector over (receiver, patch 0, patch 1, ...),
+    # so that the result is linear in the albedos as well as in E.
+    patch_count = receiver.patch_albedos.shape[0]
+    slots = jnp.eye(patch_count + 1, dtype=dtype)
 
     # Node quantities: the albedo, the hiding of each occluder, the fallback average.
-    rho_nodes = jnp.broadcast_to(receiver.albedo, e.shape).astype(e.dtype)
-    patch_count = receiver.patch_albedos.shape[0]
+    rho_nodes = jnp.broadcast_to(slots[0], node_shape + (patch_count + 1,))  # (N, n, n, S)
     inside_nodes = []
     for k in range(patch_count):
         inside = jnp.all(jnp.abs(st - receiver.patch_centers[k]) <= 0.5 * receiver.patch_sizes[k], axis=-1)
         inside_nodes.append(inside)
-        rho_nodes = jnp.where(inside, receiver.patch_albedos[k], rho_nodes)
+        rho_nodes = jnp.where(inside[..., None], slots[k + 1], rho_nodes)
     occluders = tuple(scene.occluders) if receiver_from_pixel is None else ()
     hidden_nodes = []
     if occluders:
@@ -427,7 +473,7 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     seen = usable
     for hidden in hidden_nodes:
         seen = seen & ~hidden
-    node_average = jnp.sum(weights * jnp.where(seen, rho_nodes * e, 0.0), axis=(-2, -1)) / jnp.pi
+    node_average = (weights * seen)[..., None] * rho_nodes / jnp.pi  # (N, n, n, S)
 
     # Patches: exact coverage in the image, node membership where a patch cannot be projected.
     full_patch, partial_patch, region_area, region_centroid, fallback_mixed = [], [], [], [], []
@@ -448,20 +494,21 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
             region_centroid.append(jnp.where(exact[k][:, None], centroid_k, center))
             fallback_mixed.append(~exact[k] & ~full & ~empty)
 
-    rho_base = jnp.broadcast_to(receiver.albedo, x.shape).astype(dtype)
+    rho_base = jnp.broadcast_to(slots[0], x.shape + (patch_count + 1,))  # (N, S)
     top = jnp.full(x.shape, -1)
     for k in range(patch_count):
-        rho_base = jnp.where(full_patch[k], receiver.patch_albedos[k], rho_base)
+        rho_base = jnp.where(full_patch[k][:, None], slots[k + 1], rho_base)
         top = jnp.where(full_patch[k], k, top)
-    patch_term = jnp.zeros_like(e_mean)
+    patch_term = jnp.zeros(node_shape + (patch_count + 1,), dtype)
     partial_patches = jnp.zeros(x.shape, jnp.int32)
     conflict = jnp.zeros(x.shape, bool)
     relevant = []
     for k in range(patch_count):
         relevant_k = partial_patch[k] & (top < k)
         relevant.append(relevant_k)
-        term = (receiver.patch_albedos[k] - rho_base) * region_area[k] * linear_mean(region_centroid[k])
-        patch_term = patch_term + jnp.where(relevant_k & ~fallback_mixed[k], term, 0.0)
+        term = ((slots[k + 1] - rho_base) * region_area[k][:, None])[:, None, None, :] \
+            * linear_weights(region_centroid[k])[..., None]
+        patch_term = patch_term + jnp.where((relevant_k & ~fallback_mixed[k])[:, None, None, None], term, 0.0)
         partial_patches = partial_patches + relevant_k.astype(jnp.int32)
         conflict = conflict | (relevant_k & fallback_mixed[k])
         for i in range(k):
@@ -470,7 +517,7 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
     # Occluders (camera mapping only): exact silhouettes, node visibility where they cannot be projected.
     hidden_full = jnp.zeros(x.shape, bool)
     partial_occluders = jnp.zeros(x.shape, jnp.int32)
-    occluder_term = jnp.zeros_like(e_mean)
+    occluder_term = jnp.zeros_like(patch_term)
     for occluder, hidden in zip(occluders, hidden_nodes):
         area_o, moment_o, exact, beyond, vertices_px = _silhouette_coverage(occluder, camera, receiver, center, half,
                                                                             shape_inverse)
@@ -485,14 +532,32 @@ def footprint_radiance(scene: Scene, camera: PinholeCamera | None, x, y, width_p
         hidden_full = hidden_full | full
         partial_occluders = partial_occluders + partial.astype(jnp.int32)
         conflict = conflict | mixed
-        occluder_term = occluder_term + jnp.where(partial, rho_base * area_o * linear_mean(centroid_o), 0.0)
+        term = (rho_base * area_o[:, None])[:, None, None, :] * linear_weights(centroid_o)[..., None]
+        occluder_term = occluder_term + jnp.where(partial[:, None, None, None], term, 0.0)
 
     conflict = conflict | (partial_occluders >= 2) | ((partial_occluders >= 1) & (partial_patches >= 1))
     valid = in_view & (hidden_full | ~conflict)
-    exact_value = (rho_base * e_mean + (patch_term - occluder_term) / square_area) / jnp.pi
-    exact_value = jnp.where(hidden_full, 0.0, exact_value)
-    value = jnp.where(valid, exact_value, node_average)
-    return value.reshape(shape), valid.reshape(shape)
+    exact_value = (rho_base[:, None, None, :] * weights[..., None]
+                   + (patch_term - occluder_term) / square_area[:, None, None, None]) / jnp.pi
+    exact_value = jnp.where(hidden_full[:, None, None, None], 0.0, exact_value)
+    coefficients = jnp.where(valid[:, None, None, None], exact_value, node_average)  # (N, n, n, S)
+    n = weights.shape[0]
+    return FootprintGeometry(points=points.reshape(shape + (n, n, 3)),
+                             coefficients=jnp.moveaxis(coefficients, -1, 1).reshape(shape + (patch_count + 1, n, n)),
+                             valid=valid.reshape(shape))
+
+
+def footprint_radiance_from(geometry: FootprintGeometry, scene: Scene) -> Array:
+    """The footprint-mean radiance [W/(m^2 sr)] of :func:`footprint_radiance` from its geometry
+    (:func:`footprint_geometry`) and the scene's light, occluders and albedos: the irradiance at
+    the nodes, weighted by the coefficients and the albedos (receiver, then each patch). Shape
+    ``geometry.valid.shape``. Only the irradiance is rendered: a fit whose free parameters are
+    the light's and the albedos renders this per evaluation, the geometry once."""
+    receiver = scene.receiver
+    e = irradiance(scene, geometry.points)  # (..., n, n)
+    albedos = jnp.concatenate([jnp.reshape(receiver.albedo, (1,)), receiver.patch_albedos]).astype(e.dtype)
+    weights = jnp.tensordot(geometry.coefficients, albedos, axes=[[-3], [0]])  # (..., n, n)
+    return jnp.sum(weights * e, axis=(-2, -1))
 
 
 # ---------------------------------------------------------------- kinks of the irradiance

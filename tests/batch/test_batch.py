@@ -33,7 +33,7 @@ OPTIONS = ("--no-model-selection", "--with-truth")  # each capture's truth.json:
 GOOD = ("rect_0", "rect_1", "rect_2", "disk_0", "disk_1")
 BROKEN = "rect_broken"
 STRUCTURES = 2
-PROGRAMS_PER_STRUCTURE = 2  # fit.evaluate compiles a radiance and a tangents program per structure
+PROGRAMS_PER_STRUCTURE = 3  # fit.evaluate compiles a geometry, a radiance and a tangents program per structure
 START_TIMEOUT_S = 60.0  # [s]: for a cluster's processes to come up
 BATCH_TIMEOUT_S = 240.0  # [s]: no batch here may take longer (a hang fails instead of blocking CI)
 

@@ -9,6 +9,7 @@ float64 central finite differences of the residuals (independent of any derivati
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import jax.numpy as jnp
 import numpy as np
@@ -106,10 +107,11 @@ def test_captures_of_other_sizes_and_binnings_reuse_the_compiled_chunk_programs(
     from fit.evaluate import programs
 
     capture, by_pose, _, theta = problems
-    by_pose.residuals(theta)
-    by_pose.normal_equations(theta)
-    radiance, tangents = programs(by_pose.layout, by_pose.mapping, by_pose.measurement)
-    compiled = (radiance._cache_size(), tangents._cache_size())
+    fresh = dataclasses.replace(by_pose, memo={})  # its own footprint geometry: every program runs here
+    fresh.residuals(theta)
+    fresh.normal_equations(theta)
+    geometry, radiance, tangents = programs(by_pose.layout, by_pose.mapping, by_pose.measurement)
+    compiled = (geometry._cache_size(), radiance._cache_size(), tangents._cache_size())
     small = binned(capture, 2)  # 16 x 12 values, 2 px footprints
     scenes = scenes_from_capture(small)
     measurement = measurement_of(small)
@@ -117,4 +119,4 @@ def test_captures_of_other_sizes_and_binnings_reuse_the_compiled_chunk_programs(
     assert problem.measurement != by_pose.measurement  # another footprint width ...
     problem.residuals(theta)
     problem.normal_equations(theta)
-    assert (radiance._cache_size(), tangents._cache_size()) == compiled  # ... and no new compilation
+    assert (geometry._cache_size(), radiance._cache_size(), tangents._cache_size()) == compiled  # ... and none new

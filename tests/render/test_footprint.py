@@ -34,7 +34,8 @@ from matplotlib.path import Path
 
 from render.camera import look_at, pixel_centers, pixel_to_receiver, receiver_homography
 from render.coverage import polygon_signed_area, square_overlap
-from render.measurement import footprint_edges, footprint_radiance, pixel_radiance, shadow_kink_in_footprint
+from render.measurement import (footprint_edges, footprint_geometry, footprint_radiance, footprint_radiance_from,
+                                pixel_radiance, shadow_kink_in_footprint)
 from render.psf import gaussian_kernel, gaussian_psf, psf_radius_px
 from render.raytrace import segment_hits_polygon, split_components, visible
 from render.scene import (
@@ -470,6 +471,34 @@ def test_gradients_match_central_differences(truth):
 
 WIDE_LIGHT_SIZE = 200.0  # m: a light so large that E varies by < 1e-12 relative across a pixel
 PIXEL_PITCH = 0.01  # m per px of the fiducial mapping
+
+
+def test_geometry_depends_on_neither_the_light_nor_the_albedos():
+    """footprint_geometry, which a fit computes once per pose, is the same for another light (size,
+    position, radiance) and other albedos, and footprint_radiance_from it then gives that scene's
+    footprint_radiance, in penumbra, at patch borders and at silhouettes alike (the plate placed so
+    that its silhouette crosses the patch's border: valid and invalid footprints both occur)."""
+    scene, camera = _scene(occluder_center=(-0.05, -0.45, 0.25)), _camera()
+    x, y = (jnp.asarray(np.asarray(c).ravel()) for c in pixel_centers(camera))
+    other = dataclasses.replace(
+        scene, light=dataclasses.replace(scene.light, size=jnp.asarray([0.3, 0.7]), radiance=jnp.asarray(40.0),
+                                         center=jnp.asarray([0.05, -0.1, 1.2])),
+        receiver=dataclasses.replace(scene.receiver, albedo=jnp.asarray(0.35), patch_albedos=jnp.asarray([0.6])))
+    geometry = jax.jit(footprint_geometry)(scene, camera, x, y)
+    for name, a, b in zip(geometry._fields, geometry, jax.jit(footprint_geometry)(other, camera, x, y)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    expected, valid = _footprint(other, camera, x, y)
+    np.testing.assert_array_equal(np.asarray(geometry.valid), np.asarray(valid))
+    assert 0 < np.count_nonzero(~np.asarray(valid)) < valid.size  # both branches are exercised
+    from_geometry = jax.jit(footprint_radiance_from)(geometry, other)
+    np.testing.assert_allclose(np.asarray(from_geometry), np.asarray(expected), rtol=0,
+                               atol=1e-14 * float(jnp.max(expected)))
+    # and it is linear in the albedos: the receiver's and the patch's parts add up
+    parts = [jax.jit(footprint_radiance_from)(geometry, dataclasses.replace(other, receiver=dataclasses.replace(
+        other.receiver, albedo=jnp.asarray(rho), patch_albedos=jnp.asarray([patch])))) for rho, patch in
+        ((0.35, 0.0), (0.0, 0.6))]
+    np.testing.assert_allclose(np.asarray(parts[0] + parts[1]), np.asarray(expected), rtol=0,
+                               atol=1e-14 * float(jnp.max(expected)))
 
 
 def _flat_scene(patch_s_min, patch_albedo=0.3, albedo=0.9):
