@@ -17,7 +17,7 @@ vectors over its values:
 So one pose's radiance and its P tangents are rendered once per evaluation
 (whatever its frame count), and only for the values some frame of it weights,
 and memory holds one pose's (N, P) tangents, not the (F N, P) Jacobian. The
-rendering runs in chunks of CHUNK values through one compiled program per fit
+rendering runs in chunks of CHUNK values (OCCLUDED_CHUNK with occluders) through one compiled program per fit
 structure, shared by every pose (the poses' scenes are its arguments), every
 chunk and every capture size or binning: a capture of another shape compiles
 nothing new. The contraction runs in float64 in NumPy, also for a float32 model.
@@ -44,6 +44,11 @@ from render import psf
 from render.measurement import FootprintGeometry, footprint_geometry, footprint_radiance_from
 
 CHUNK = 2048  # values per call of a compiled chunk program: every capture size runs the same programs
+# ... where a pose's scene has occluders: below render.shadow.LEAN_MIN_POINTS nodes per call the shadow
+# is the careful kernel's on the penumbra points alone (the fused kernel runs on all of a call's slots
+# once one point needs it); measured on the 320 x 240 blocker capture's warm fit: 1.37 s against 1.63 s
+# at 2048 (2.30 s at 4096); the unoccluded 1024 x 1024 capture's: 9.3 s against 7.6 s at 2048.
+OCCLUDED_CHUNK = 1024
 CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of this resolution (see canonical_view)
 MEMO_SIZE = 2  # radiances of every value a problem keeps, by theta (the outlier loop asks twice at one theta)
 _PROGRAMS: dict = {}
@@ -75,7 +80,7 @@ def canonical_view(camera, homography=None, dtype=jnp.float64):
 
 
 def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Measurement):
-    """(geometry, radiance, tangents), jitted, of one chunk of CHUNK values of one pose, compiled
+    """(geometry, radiance, tangents), jitted, of one chunk of values (CHUNK, or OCCLUDED_CHUNK) of one pose, compiled
     once per structure (the free parameters, the pixel mapping, the measurement kind and node
     order; and the scene's pytree structure, its dtype), shared by every pose, every chunk and every
     capture size and binning.
@@ -264,6 +269,7 @@ class PoseByPose:
     def __post_init__(self):
         self._geometry, self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
         self._geometries = {}  # pose -> its values' footprint geometry (points, coefficients), NumPy
+        self._chunk = OCCLUDED_CHUNK if any(scene.occluders for scene in self.scenes) else CHUNK
         self._camera, self._shift, _ = canonical_view(self.camera, dtype=self.data.x.dtype)
         self._poses = sorted(set(self.frame_pose))
         self._frames = {p: [f for f, q in enumerate(self.frame_pose) if q == p] for p in self._poses}
@@ -332,13 +338,13 @@ class PoseByPose:
                 return program(theta, scene, self.base_center, self._camera, jnp.asarray(x), jnp.asarray(y),
                                jnp.asarray(st), homography, width)
 
-            return by_chunks(call, index.size, self._inputs(p, index)[:3])
+            return by_chunks(call, index.size, self._inputs(p, index)[:3], self._chunk)
         points, coefficients = self.pose_geometry(p)
 
         def call(points, coefficients):
             return program(theta, scene, self.base_center, jnp.asarray(points), jnp.asarray(coefficients))
 
-        return by_chunks(call, index.size, (points[index], coefficients[index]))
+        return by_chunks(call, index.size, (points[index], coefficients[index]), self._chunk)
 
     def pose_geometry(self, p: int) -> tuple[np.ndarray, np.ndarray]:
         """(points (M, n, n, 3) [m], coefficients (M, S, n, n) [1/sr]) of every value of pose p (with a
@@ -355,7 +361,7 @@ class PoseByPose:
                                       None if shape is None else jnp.asarray(shape))
 
             everything = np.arange(self._coordinates[0].size)
-            self._geometries[p] = by_chunks(call, everything.size, self._inputs(p, everything))
+            self._geometries[p] = by_chunks(call, everything.size, self._inputs(p, everything), self._chunk)
         return self._geometries[p]
 
     def _seen(self, theta, p: int, everything: bool, tangents: bool):
