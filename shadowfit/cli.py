@@ -508,7 +508,7 @@ def _add_demo(commands) -> None:
 
 
 CACHE_ENVIRONMENT = "SHADOWFIT_JAX_CACHE"  # a directory, or "off"
-CACHE_MIN_COMPILE_S = 1.0  # [s]: programs that compile faster than this are not cached
+CACHE_MIN_COMPILE_S = 0.0  # [s]: programs that compile faster than this are not cached (0: every one)
 
 
 def compilation_cache_dir() -> Path | None:
