@@ -51,6 +51,7 @@ CHUNK = 2048  # values per call of a compiled chunk program: every capture size 
 OCCLUDED_CHUNK = 1024
 CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of this resolution (see canonical_view)
 MEMO_SIZE = 2  # radiances of every value a problem keeps, by theta (the outlier loop asks twice at one theta)
+TANGENTS_KEY = "tangents"  # the memo's entry of the last theta's radiance tangents (PoseByPose._tangents_at)
 _PROGRAMS: dict = {}
 
 
@@ -250,8 +251,9 @@ class PoseByPose:
         scenes, base_center, camera, sensor: the model's fixed inputs (in the model's dtype).
         frame_pose: each frame's pose index.
         progress: optional callable(done, total) after each pose of an evaluation.
-        memo: the radiances of every value at the last few theta (:meth:`radiance`), shared with the
-            problem's reweighted copies (the radiance does not depend on the weights).
+        memo: the radiances of every value at the last few theta (:meth:`radiance`) and their tangents
+            at the last theta of a normal-equation evaluation, shared with the problem's reweighted
+            copies (neither depends on the weights).
     """
 
     layout: model.ParameterLayout
@@ -406,10 +408,25 @@ class PoseByPose:
     def _remember(self, key: bytes, p: int, value) -> None:
         """Keep pose p's radiance of every value at the theta of ``key`` (the last MEMO_SIZE thetas)."""
         if key not in self.memo:
-            while len(self.memo) >= MEMO_SIZE:
-                self.memo.pop(next(iter(self.memo)))
+            while sum(isinstance(k, bytes) for k in self.memo) >= MEMO_SIZE:
+                self.memo.pop(next(k for k in self.memo if isinstance(k, bytes)))
             self.memo[key] = {}
         self.memo[key][p] = value
+
+    def _tangents_at(self, theta, p: int):
+        """(L (N,), dL (N, P)) of every value of pose p at theta, float64: rendered, or kept from the
+        last theta they were rendered at. They do not depend on the weights, so that a reweighted
+        copy of the problem (the outlier loop's next round, which starts where the last one ended)
+        contracts them with its own weights without rendering them again. Kept in ``memo``, which
+        a problem with other inputs (:meth:`with_homographies`) does not share."""
+        key = np.asarray(theta, np.float64).tobytes()
+        kept_key, kept = self.memo.get(TANGENTS_KEY, (None, {}))
+        if kept_key != key:
+            kept_key, kept = key, {}
+        if p not in kept:
+            kept[p] = self._seen(theta, p, everything=True, tangents=True)
+        self.memo[TANGENTS_KEY] = (kept_key, kept)
+        return kept[p]
 
     def predicted(self, theta) -> np.ndarray:
         """Predicted black-subtracted DN of every value and frame, masked ones too, (F, N)."""
@@ -439,7 +456,7 @@ class PoseByPose:
         residuals (F_p, N)), float64."""
         # every value, masked ones too (a few more than the residuals need): the prediction at this
         # theta, which the outlier test and the reweighting ask for next, is then known
-        value, derivative = self._seen(theta, p, everything=True, tangents=True)
+        value, derivative = self._tangents_at(theta, p)
         self._remember(np.asarray(theta, np.float64).tobytes(), p, value)
         frames = self._frames[p]
         scale = self._scale[frames]

@@ -120,3 +120,29 @@ def test_captures_of_other_sizes_and_binnings_reuse_the_compiled_chunk_programs(
     problem.residuals(theta)
     problem.normal_equations(theta)
     assert (geometry._cache_size(), radiance._cache_size(), tangents._cache_size()) == compiled  # ... and none new
+
+
+def test_a_reweighted_problem_reuses_the_tangents_and_contracts_them_with_its_own_weights(problems):
+    """The outlier loop's next round starts where the last ended: its normal equations at that theta
+    reuse the radiance tangents (they do not depend on the weights) and equal those of a problem with
+    the same weights that renders them anew; another theta renders them again."""
+    _, by_pose, _, theta = problems
+    base = dataclasses.replace(by_pose, memo={})
+    base.normal_equations(theta)
+    weight = np.asarray(base.data.weight)
+    weight = weight * np.linspace(0.5, 1.5, weight.size).reshape(weight.shape)
+    reweighted = base.reweighted(weight)
+    calls = []
+    program = reweighted._tangents
+    reweighted._tangents = lambda *args: calls.append(1) or program(*args)
+    normal, gradient, residuals = reweighted.normal_equations(theta)
+    assert calls == []
+    fresh_normal, fresh_gradient, fresh_residuals = dataclasses.replace(by_pose, memo={}).reweighted(
+        weight).normal_equations(theta)
+    np.testing.assert_array_equal(residuals, fresh_residuals)
+    np.testing.assert_allclose(normal, fresh_normal, rtol=1e-13, atol=1e-15 * np.abs(fresh_normal).max())
+    np.testing.assert_allclose(gradient, fresh_gradient, rtol=1e-13, atol=1e-15 * np.abs(fresh_gradient).max())
+    unweighted_normal, _, _ = base.normal_equations(theta)
+    assert not np.allclose(normal, unweighted_normal, rtol=1e-6)  # the weights did change the contraction
+    reweighted.normal_equations(theta + 1e-3)
+    assert len(calls) > 0
