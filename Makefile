@@ -44,7 +44,7 @@ test-fast: $(STAMP) chromium
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow and not validation"
 
 ## validate: the statistical validation (fits over 60 noise seeds per realistic capture, about
-## 15 minutes on 2 cores; tests/fit/test_realistic_ensembles.py); CI runs it after the suite
+## 2 minutes on 2 cores; tests/fit/test_realistic_ensembles.py); CI runs it after the suite
 validate: $(STAMP)
 	$(PY) -m pytest -q -rP -n 2 --dist loadgroup -m validation tests/fit/test_realistic_ensembles.py
 
