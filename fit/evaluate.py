@@ -51,7 +51,6 @@ CHUNK = 2048  # values per call of a compiled chunk program: every capture size 
 OCCLUDED_CHUNK = 1024
 CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of this resolution (see canonical_view)
 MEMO_SIZE = 2  # radiances of every value a problem keeps, by theta (the outlier loop asks twice at one theta)
-TANGENTS_KEY = "tangents"  # the memo's entry of the last theta's radiance tangents (PoseByPose._tangents_at)
 _PROGRAMS: dict = {}
 
 
@@ -251,9 +250,9 @@ class PoseByPose:
         scenes, base_center, camera, sensor: the model's fixed inputs (in the model's dtype).
         frame_pose: each frame's pose index.
         progress: optional callable(done, total) after each pose of an evaluation.
-        memo: the radiances of every value at the last few theta (:meth:`radiance`) and their tangents
-            at the last theta of a normal-equation evaluation, shared with the problem's reweighted
-            copies (neither depends on the weights).
+        memo: ``"radiances"``: the radiances of every value at the last few theta (:meth:`radiance`);
+            ``"tangents"``: their tangents at ``"tangents_at"``, the last theta of a normal-equation
+            evaluation; shared with the problem's reweighted copies (neither depends on the weights).
     """
 
     layout: model.ParameterLayout
@@ -272,6 +271,7 @@ class PoseByPose:
         self._geometry, self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
         self._geometries = {}  # pose -> its values' footprint geometry (points, coefficients), NumPy
         self._chunk = OCCLUDED_CHUNK if any(scene.occluders for scene in self.scenes) else CHUNK
+        self._width = jnp.asarray(self.measurement.width_px, self.data.x.dtype)
         self._camera, self._shift, _ = canonical_view(self.camera, dtype=self.data.x.dtype)
         self._poses = sorted(set(self.frame_pose))
         self._frames = {p: [f for f, q in enumerate(self.frame_pose) if q == p] for p in self._poses}
@@ -334,11 +334,10 @@ class PoseByPose:
         scene = self.scenes[p]
         if self._geometry is None:  # the centre model: the values' rays
             homography = self._homography[p]
-            width = jnp.asarray(self.measurement.width_px, self._dtype)
 
             def call(x, y, st):
                 return program(theta, scene, self.base_center, self._camera, jnp.asarray(x), jnp.asarray(y),
-                               jnp.asarray(st), homography, width)
+                               jnp.asarray(st), homography, self._width)
 
             return by_chunks(call, index.size, self._inputs(p, index)[:3], self._chunk)
         points, coefficients = self.pose_geometry(p)
@@ -346,7 +345,9 @@ class PoseByPose:
         def call(points, coefficients):
             return program(theta, scene, self.base_center, jnp.asarray(points), jnp.asarray(coefficients))
 
-        return by_chunks(call, index.size, (points[index], coefficients[index]), self._chunk)
+        if index.size < points.shape[0]:  # (index is sorted and unique: all of them is every value, in order)
+            points, coefficients = points[index], coefficients[index]
+        return by_chunks(call, index.size, (points, coefficients), self._chunk)
 
     def pose_geometry(self, p: int) -> tuple[np.ndarray, np.ndarray]:
         """(points (M, n, n, 3) [m], coefficients (M, S, n, n) [1/sr]) of every value of pose p (with a
@@ -355,11 +356,10 @@ class PoseByPose:
         the problem's reweighted copies)."""
         if p not in self._geometries:
             homography = self._homography[p]
-            width = jnp.asarray(self.measurement.width_px, self._dtype)
             scene = self.scenes[p]
 
             def call(x, y, st, shape=None):
-                return self._geometry(scene, self._camera, jnp.asarray(x), jnp.asarray(y), homography, width,
+                return self._geometry(scene, self._camera, jnp.asarray(x), jnp.asarray(y), homography, self._width,
                                       None if shape is None else jnp.asarray(shape))
 
             everything = np.arange(self._coordinates[0].size)
@@ -395,7 +395,7 @@ class PoseByPose:
     def radiance(self, theta, everything: bool = True) -> dict:
         """pose -> L (N,) [W/(m^2 sr)], float64 (``everything=False``: only the weighted values, 0 elsewhere)."""
         key = np.asarray(theta, np.float64).tobytes() if everything else None
-        known = self.memo.get(key, {}) if key is not None else {}
+        known = self.memo.get("radiances", {}).get(key, {}) if key is not None else {}
         out = {}
         for k, p in enumerate(self._poses):
             out[p] = known[p] if p in known else self._seen(theta, p, everything, tangents=False)[0]
@@ -407,11 +407,12 @@ class PoseByPose:
 
     def _remember(self, key: bytes, p: int, value) -> None:
         """Keep pose p's radiance of every value at the theta of ``key`` (the last MEMO_SIZE thetas)."""
-        if key not in self.memo:
-            while sum(isinstance(k, bytes) for k in self.memo) >= MEMO_SIZE:
-                self.memo.pop(next(k for k in self.memo if isinstance(k, bytes)))
-            self.memo[key] = {}
-        self.memo[key][p] = value
+        radiances = self.memo.setdefault("radiances", {})
+        if key not in radiances:
+            while len(radiances) >= MEMO_SIZE:
+                radiances.pop(next(iter(radiances)))
+            radiances[key] = {}
+        radiances[key][p] = value
 
     def _tangents_at(self, theta, p: int):
         """(L (N,), dL (N, P)) of every value of pose p at theta, float64: rendered, or kept from the
@@ -420,12 +421,11 @@ class PoseByPose:
         contracts them with its own weights without rendering them again. Kept in ``memo``, which
         a problem with other inputs (:meth:`with_homographies`) does not share."""
         key = np.asarray(theta, np.float64).tobytes()
-        kept_key, kept = self.memo.get(TANGENTS_KEY, (None, {}))
-        if kept_key != key:
-            kept_key, kept = key, {}
+        if self.memo.get("tangents_at") != key:
+            self.memo["tangents_at"], self.memo["tangents"] = key, {}
+        kept = self.memo["tangents"]
         if p not in kept:
             kept[p] = self._seen(theta, p, everything=True, tangents=True)
-        self.memo[TANGENTS_KEY] = (kept_key, kept)
         return kept[p]
 
     def predicted(self, theta) -> np.ndarray:
