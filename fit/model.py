@@ -255,10 +255,14 @@ def noise_sigma(signal, sensor, pixels_per_value: int = 1, prnu_rms: float = 0.0
     plus an uncorrected photo-response non-uniformity ``prnu_rms`` [1] carried in the variance,
     (prnu_rms signal)^2 / pixels_per_value (a block's pixels have independent gains)."""
     signal = np.maximum(np.asarray(signal), 0.0)
-    electrons = signal * float(sensor.gain)
-    variance = ((electrons + pixels_per_value * float(sensor.read_noise) ** 2) / float(sensor.gain) ** 2
-                + pixels_per_value * QUANTISATION_VARIANCE + (prnu_rms * signal) ** 2 / pixels_per_value)
-    return np.sqrt(variance)
+    gain = float(sensor.gain)
+    # variance = s (1 / g + (prnu^2 / n) s) + n (r^2 / g^2 + q), in place: a fit evaluates it on every value
+    # of every frame several times
+    variance = signal * (float(prnu_rms) ** 2 / pixels_per_value)
+    variance += 1.0 / gain
+    variance *= signal
+    variance += pixels_per_value * (float(sensor.read_noise) ** 2 / gain**2 + QUANTISATION_VARIANCE)
+    return np.sqrt(variance, out=variance)
 
 
 @dataclasses.dataclass(frozen=True)
