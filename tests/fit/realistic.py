@@ -34,7 +34,7 @@ MONTE_CARLO_RESOLUTION = (32, 24)  # px: the Monte Carlo path is slow
 
 def scene() -> dict:
     out = copy.deepcopy(SCENE)
-    out["occluders"] = [OCCLUDER]
+    out["occluders"] = [copy.deepcopy(OCCLUDER)]
     return out
 
 
