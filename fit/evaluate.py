@@ -51,6 +51,10 @@ CHUNK = 2048  # values per call of a compiled chunk program: every capture size 
 OCCLUDED_CHUNK = 1024
 CANONICAL_RESOLUTION = 8192  # px: the chunk programs see every camera as one of this resolution (see canonical_view)
 MEMO_SIZE = 2  # radiances of every value a problem keeps, by theta (the outlier loop asks twice at one theta)
+# [standard errors]: normal equations at a theta this close to where the kept tangents were rendered reuse
+# them (the chord method: the residuals exact at theta, the Jacobian from that nearby point); see
+# PoseByPose.normal_equations. 0: every theta renders its own.
+CHORD_SIGMA = 0.1
 _PROGRAMS: dict = {}
 
 
@@ -88,7 +92,7 @@ def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Mea
     The footprint model splits in two (:func:`render.measurement.footprint_geometry`): what does
     not depend on theta (the nodes' receiver points, the coefficients that turn their irradiance and
     the albedos into the footprint mean: the camera rays, the patches' and silhouettes' coverage),
-    ``geometry(scene, camera, x, y, st, homography, width_px, shape)`` -> (points, coefficients),
+    ``geometry(scene, camera, x, y, st, homography, width_px, shape)`` -> (points, coefficients, valid),
     computed once per pose; and the rest, per evaluation: ``radiance(theta, scene, base_center,
     points, coefficients)`` -> L (CHUNK,) and ``tangents(...)`` -> (L, dL/dtheta (CHUNK, P)), before
     any PSF, which render only the irradiance at the nodes. ``shape``: None, or the footprints'
@@ -157,7 +161,7 @@ def programs(layout: model.ParameterLayout, mapping: str, measurement: model.Mea
             def geometry(scene, camera, x, y, homography, width_px, shape=None):
                 g = footprint_geometry(scene, camera, x, y, width_px, measurement.order,
                                        None if mapping == "camera" else homography, shape)
-                return g.points, g.coefficients
+                return g.points, g.coefficients, g.valid
 
             geometry = jax.jit(geometry)
         _PROGRAMS[key] = (geometry, jax.jit(radiance), jax.jit(tangents))
@@ -269,7 +273,7 @@ class PoseByPose:
 
     def __post_init__(self):
         self._geometry, self._radiance, self._tangents = programs(self.layout, self.mapping, self.measurement)
-        self._geometries = {}  # pose -> its values' footprint geometry (points, coefficients), NumPy
+        self._geometries = {}  # pose -> its values' footprint geometry (points, coefficients, valid), NumPy
         self._chunk = OCCLUDED_CHUNK if any(scene.occluders for scene in self.scenes) else CHUNK
         self._width = jnp.asarray(self.measurement.width_px, self.data.x.dtype)
         self._camera, self._shift, _ = canonical_view(self.camera, dtype=self.data.x.dtype)
@@ -280,6 +284,8 @@ class PoseByPose:
         self._exposure = np.asarray(self.data.exposure, np.float64)
         self._weight = np.asarray(self.data.weight, np.float64)
         self._scale = self._weight * self._response[None, :] * self._exposure[:, None]  # a_fn [1 / (W m^-2 sr^-1)]
+        self._weights_squared = {}  # pose p -> A_p, sum over its frames of a_fn^2 (N,)
+        self._weighted = (None, {})  # (theta, pose -> the weighted values' radiance): see radiance()
         fiducial_footprints = self.mapping == "fiducials" and self.measurement.kind == "footprint"
         self._homography = {p: (canonical_view(self.camera, self.data.homographies[p], self._dtype)[2]
                                 if fiducial_footprints else jnp.eye(3, dtype=self._dtype)) for p in self._poses}
@@ -354,6 +360,17 @@ class PoseByPose:
         PSF, of its padded grid): the footprint model's part that theta does not change
         (:func:`render.measurement.footprint_geometry`), computed on first use and kept (also by
         the problem's reweighted copies)."""
+        return self._pose_geometry(p)[:2]
+
+    def pose_valid(self, p: int) -> np.ndarray:
+        """(M,) bool: the values of pose p (with a PSF, of its padded grid) whose footprint the model
+        treats exactly (``valid`` of :func:`render.measurement.footprint_geometry`), from the kept
+        geometry; every value for the centre model."""
+        if self._geometry is None:
+            return np.ones(self._coordinates[0].size, bool)
+        return self._pose_geometry(p)[2]
+
+    def _pose_geometry(self, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if p not in self._geometries:
             homography = self._homography[p]
             scene = self.scenes[p]
@@ -393,16 +410,23 @@ class PoseByPose:
         return full, full_derivative
 
     def radiance(self, theta, everything: bool = True) -> dict:
-        """pose -> L (N,) [W/(m^2 sr)], float64 (``everything=False``: only the weighted values, 0 elsewhere)."""
-        key = np.asarray(theta, np.float64).tobytes() if everything else None
-        known = self.memo.get("radiances", {}).get(key, {}) if key is not None else {}
+        """pose -> L (N,) [W/(m^2 sr)], float64 (``everything=False``: the weighted values, others 0 or,
+        where every value's radiance at theta is kept, theirs; kept for the last theta by this problem
+        alone (its weights say which values it holds), for the chord step of :meth:`normal_equations`
+        at the same theta)."""
+        key = np.asarray(theta, np.float64).tobytes()
+        known = dict(self.memo.get("radiances", {}).get(key, {}))
+        if not everything and self._weighted[0] == key:
+            known = {**self._weighted[1], **known}
         out = {}
         for k, p in enumerate(self._poses):
             out[p] = known[p] if p in known else self._seen(theta, p, everything, tangents=False)[0]
             self._report(k)
-        if key is not None:
+        if everything:
             for p, value in out.items():
                 self._remember(key, p, value)
+        else:
+            self._weighted = (key, out)
         return out
 
     def _remember(self, key: bytes, p: int, value) -> None:
@@ -428,8 +452,18 @@ class PoseByPose:
             kept[p] = self._seen(theta, p, everything=True, tangents=True)
         return kept[p]
 
-    def predicted(self, theta) -> np.ndarray:
-        """Predicted black-subtracted DN of every value and frame, masked ones too, (F, N)."""
+    def predicted(self, theta, with_tangents: bool = False) -> np.ndarray:
+        """Predicted black-subtracted DN of every value and frame, masked ones too, (F, N).
+
+        ``with_tangents``: where this theta's radiances are not known yet, render them with their
+        tangents (:meth:`_tangents_at`, kept), for a normal-equation evaluation at the same theta
+        that follows (the outlier loop's refit): one rendering of the values instead of two."""
+        if with_tangents:
+            key = np.asarray(theta, np.float64).tobytes()
+            known = self.memo.get("radiances", {}).get(key, {})
+            for p in self._poses:
+                if p not in known:
+                    self._remember(key, p, self._tangents_at(theta, p)[0])
         seen = self.radiance(theta)
         return np.stack([self._response * self._exposure[f] * seen[p] for f, p in enumerate(self.frame_pose)])
 
@@ -440,29 +474,71 @@ class PoseByPose:
                          for f, p in enumerate(self.frame_pose)]).ravel()
 
     def normal_equations(self, theta):
-        """(J^T J (P, P), J^T r (P,), residuals (F N,)) at theta, float64; J = d residuals / d theta."""
+        """(J^T J (P, P), J^T r (P,), residuals (F N,)) at theta, float64; J = d residuals / d theta.
+
+        The residuals are always theta's own. J is too, unless the tangents kept from the last
+        rendering (:meth:`_tangents_at`, at theta_J) lie within ``CHORD_SIGMA`` standard errors of
+        theta (per parameter, from their own J^T J with this problem's weights): then theta renders
+        only its radiance and J is theta_J's (the chord method, as the last Gauss-Newton steps near
+        an optimum take them). The optimum J(theta_J)^T r(theta) = 0 then differs from the exact one
+        by about |J(theta_J) - J(theta)| / |J| standard errors, the Jacobian's relative change over
+        a tenth of a standard error. Measured on the blocker capture of
+        tests/fit/test_coarse_to_fine.py: optima within 9e-5 standard errors of those of exact
+        Jacobians (the convergence test's tolerance is 1e-3), standard errors within 6e-5, and the
+        exact Gauss-Newton step left at the optimum within the strict tolerance."""
+        reuse = self._tangents_near(theta)
         normal = np.zeros((self.size, self.size))
         gradient = np.zeros(self.size)
         residuals = np.empty(self._weight.shape)
         for k, p in enumerate(self._poses):
-            pose_normal, pose_gradient, residuals[self._frames[p]] = self.pose_normal_equations(theta, p)
+            pose_normal, pose_gradient, residuals[self._frames[p]] = self.pose_normal_equations(theta, p, reuse)
             normal += pose_normal
             gradient += pose_gradient
             self._report(k)
         return normal, gradient, residuals.ravel()
 
-    def pose_normal_equations(self, theta, p: int):
+    def _tangents_near(self, theta) -> bool:
+        """The kept tangents (every pose's) were rendered at another theta within ``CHORD_SIGMA``
+        standard errors of this one (see :meth:`normal_equations`)."""
+        at, kept = self.memo.get("tangents_at"), self.memo.get("tangents", {})
+        if CHORD_SIGMA <= 0 or at is None or at == np.asarray(theta, np.float64).tobytes() \
+                or any(p not in kept for p in self._poses):
+            return False
+        normal = sum(self._curvature(p, kept[p][1]) for p in self._poses)
+        if not np.all(np.isfinite(normal)):
+            return False
+        sigma = np.sqrt(np.maximum(np.diag(np.linalg.pinv(normal)), 0.0))
+        return bool(np.all(np.abs(np.asarray(theta, np.float64) - np.frombuffer(at)) <= CHORD_SIGMA * sigma))
+
+    def _curvature(self, p: int, derivative) -> np.ndarray:
+        """dL_p^T diag(A_p) dL_p (P, P): pose p's share of J^T J with this problem's weights."""
+        if p not in self._weights_squared:
+            self._weights_squared[p] = np.sum(self._scale[self._frames[p]] ** 2, axis=0)  # A_p
+        return derivative.T @ (self._weights_squared[p][:, None] * derivative)
+
+    def pose_normal_equations(self, theta, p: int, reuse_tangents: bool = False):
         """Pose p's share of :meth:`normal_equations`: (J_p^T J_p (P, P), J_p^T r_p (P,), its frames'
-        residuals (F_p, N)), float64."""
+        residuals (F_p, N)), float64. ``reuse_tangents``: J_p from the kept tangents (the chord
+        step of :meth:`normal_equations`), the radiance rendered at theta."""
         # every value, masked ones too (a few more than the residuals need): the prediction at this
         # theta, which the outlier test and the reweighting ask for next, is then known
-        value, derivative = self._tangents_at(theta, p)
-        self._remember(np.asarray(theta, np.float64).tobytes(), p, value)
+        key = np.asarray(theta, np.float64).tobytes()
+        if reuse_tangents:  # the weighted values' radiance suffices (the residuals of the others are 0)
+            derivative = self.memo["tangents"][p][1]
+            known = self.memo.get("radiances", {}).get(key, {})
+            if p in known:
+                value = known[p]
+            else:
+                weighted = self._weighted[1] if self._weighted[0] == key else {}
+                value = weighted[p] if p in weighted else self._seen(theta, p, everything=False, tangents=False)[0]
+                self._weighted = (key, {**weighted, p: value})
+        else:
+            value, derivative = self._tangents_at(theta, p)
+            self._remember(key, p, value)
         frames = self._frames[p]
         scale = self._scale[frames]
         residuals = self._whitened_signal[frames] - scale * value
-        curvature = np.sum(scale**2, axis=0)  # A_p
-        normal = derivative.T @ (curvature[:, None] * derivative)
+        normal = self._curvature(p, derivative)
         gradient = -(derivative.T @ np.sum(scale * residuals, axis=0))  # -dL^T U_p
         return normal, gradient, residuals
 
@@ -523,7 +599,8 @@ class WholeProgram:
     def normal_equations(self, theta):
         return self._problem.normal_equations(theta)
 
-    def predicted(self, theta) -> np.ndarray:
+    def predicted(self, theta, with_tangents: bool = False) -> np.ndarray:
+        """Predicted signal (F, N); ``with_tangents`` is :class:`PoseByPose`'s hint, of no use here."""
         data = self.observations
         unit = dataclasses.replace(data, weight=jnp.ones_like(data.weight))  # residual = measured - predicted
         difference = np.asarray(self.residual_fun(jnp.asarray(theta), unit, *self.data[1:]),

@@ -149,10 +149,32 @@ def footprint_valid(capture: Capture, scenes, measurement: model.Measurement) ->
     for p, scene in enumerate(scenes):
         valid = _pose_map(capture, p, lambda camera, x, y, homography, shape: _validity(
             scene, camera, x, y, measurement.width_px, measurement.order, homography, shape))
-        if measurement.psf_sigma_px > 0.0:
-            radius = model.psf_radius_px(measurement.psf_sigma_px)
-            valid = ~ndimage.binary_dilation(~valid, structure=np.ones((3, 3), bool), iterations=radius)
-        out.append(valid)
+        out.append(_within_psf(valid, measurement))
+    return np.stack(out)
+
+
+def _within_psf(valid: np.ndarray, measurement: model.Measurement) -> np.ndarray:
+    """``valid`` (ny, nx) less every value within the PSF's kernel radius of an invalid one."""
+    if measurement.psf_sigma_px == 0.0:
+        return valid
+    radius = model.psf_radius_px(measurement.psf_sigma_px)
+    return ~ndimage.binary_dilation(~valid, structure=np.ones((3, 3), bool), iterations=radius)
+
+
+def problem_footprint_valid(capture: Capture, problem: evaluate.PoseByPose, measurement: model.Measurement
+                            ) -> np.ndarray:
+    """:func:`footprint_valid` from the footprint geometry a float64 :class:`fit.evaluate.PoseByPose`
+    keeps (:meth:`~fit.evaluate.PoseByPose.pose_valid`: the same footprints, computed once for both);
+    poses without a frame count as valid (no value uses them)."""
+    ny, nx = capture.x_px.shape
+    m = model.psf_radius_px(measurement.psf_sigma_px) if measurement.psf_sigma_px > 0.0 else 0
+    out = []
+    for p in range(len(problem.scenes)):
+        if p not in set(int(q) for q in capture.pose):
+            out.append(np.ones((ny, nx), bool))
+            continue
+        valid = problem.pose_valid(p).reshape(ny + 2 * m, nx + 2 * m)[m:m + ny, m:m + nx]
+        out.append(_within_psf(valid, measurement))
     return np.stack(out)
 
 
@@ -460,11 +482,21 @@ def _fit(capture: Capture, free, solver, start=None, max_iterations=MAX_ITERATIO
     free = default_free(scenes[0]) if free is None else tuple(free)
     layout = model.layout_for(free, scenes[0])
     measured_by = measurement_of(capture, measurement)
-    valid = footprint_valid(capture, scenes, measured_by)
-    data = observations(capture, scenes, measured_by, valid)
     base_center = jnp.asarray(model.light_center(scenes[0].light))
-    problem, compiled = least_squares(layout, capture, scenes, data, measured_by, solver, max_iterations, dtype,
-                                      pose_progress)
+    if solver == "lm" and measured_by.kind == "footprint" and jnp.dtype(dtype) == jnp.float64:
+        # which footprints are exact comes with the problem's footprint geometry (computed once for both)
+        every = np.ones((len(scenes),) + capture.x_px.shape, bool)
+        problem, compiled = least_squares(layout, capture, scenes, observations(capture, scenes, measured_by, every),
+                                          measured_by, solver, max_iterations, dtype, pose_progress)
+        valid = problem_footprint_valid(capture, problem, measured_by)
+        problem = problem.reweighted(np.asarray(problem.observations.weight, np.float64)
+                                     * valid[capture.pose].reshape(len(capture.signal), -1))
+        data = problem.observations
+    else:  # (a float32 model's footprints would be judged in float32)
+        valid = footprint_valid(capture, scenes, measured_by)
+        data = observations(capture, scenes, measured_by, valid)
+        problem, compiled = least_squares(layout, capture, scenes, data, measured_by, solver, max_iterations, dtype,
+                                          pose_progress)
     if refine is None:
         theta0 = initial_theta(layout, scenes, problem)
         for name, value in (start or {}).items():
@@ -650,8 +682,8 @@ def _without_outliers(capture, solution, problem, compiled, solver, max_iteratio
     mask = kink_free(capture, fitted_scenes(), measurement) if layout is not None else True
     candidates = usable & mask
 
-    def z_of():
-        predicted = state["problem"].predicted(state["solution"].theta)
+    def z_of():  # a refit at this theta may follow: its tangents are rendered with the prediction
+        predicted = state["problem"].predicted(state["solution"].theta, with_tangents=True)
         sigma = model.noise_sigma(predicted, capture.sensor, capture.pixels_per_value, capture_prnu(capture))
         return (signal - predicted) / sigma
 

@@ -102,3 +102,42 @@ def _start(layout, scenes, problem):
     from fit.fitter import initial_theta
 
     return initial_theta(layout, scenes, problem)
+
+
+def test_chord_steps_reach_the_optimum_of_exact_jacobians(blocker_capture, monkeypatch):
+    """The last Gauss-Newton steps reuse the tangents kept from a point within CHORD_SIGMA standard
+    errors (fit.evaluate.PoseByPose.normal_equations): the optimum, its chi^2 and its standard errors
+    are those of a fit that renders the tangents at every theta, and the exact Jacobian's
+    Gauss-Newton step left at it gains less than the strict convergence tolerance."""
+    from fit import evaluate
+    from fit.evaluate import gauss_newton_step
+    from fit.solvers import NEWTON_DECREMENT_TOLERANCE
+
+    free = realistic.FREE
+    calls = {"tangents": 0, "radiance": 0}
+    seen = evaluate.PoseByPose._seen
+
+    def counted(self, theta, p, everything, tangents):
+        calls["tangents" if tangents else "radiance"] += self._count == blocker_capture.x_px.size
+        return seen(self, theta, p, everything, tangents)
+
+    monkeypatch.setattr(evaluate.PoseByPose, "_seen", counted)
+    chord = fit_capture(blocker_capture, free, coarse=2)
+    with_chord = dict(calls)
+    monkeypatch.setattr(evaluate, "CHORD_SIGMA", 0.0)
+    calls.update(tangents=0, radiance=0)
+    exact = fit_capture(blocker_capture, free, coarse=2)
+    assert chord.converged and exact.converged and chord.used == exact.used
+    assert with_chord["tangents"] < calls["tangents"]  # a full-resolution step took the chord
+    assert _agree(exact, chord) < 1e-3  # measured 9e-5 (1.4e-2 with CHORD_SIGMA 5)
+    assert abs(chord.chi2 - exact.chi2) < 1e-6 * exact.chi2
+    for name in exact.standard_errors:  # measured within 6e-5 (1.2e-2 with CHORD_SIGMA 5)
+        np.testing.assert_allclose(chord.standard_errors[name], exact.standard_errors[name], rtol=1e-3)
+    scenes = scenes_from_capture(blocker_capture)
+    layout = model.layout_for(free, scenes[0])
+    measured_by = measurement_of(blocker_capture)
+    problem, _ = least_squares(layout, blocker_capture, scenes, observations(blocker_capture, scenes, measured_by),
+                               measured_by)
+    problem = problem.reweighted(np.asarray(chord.observations.weight))  # the chord fit's final weights
+    normal, gradient, _ = problem.normal_equations(chord.theta)  # rendered at its optimum (CHORD_SIGMA 0)
+    assert float(gradient @ gauss_newton_step(normal, gradient)) < NEWTON_DECREMENT_TOLERANCE

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fit import load_capture, model
+from fit import evaluate, load_capture, model
 from fit.evaluate import PoseByPose, gauss_newton_step, spectrum
 from fit.fitter import least_squares, measurement_of, observations, scenes_from_capture
 from tests.fit.synthetic import PLAN, SCENE, write
@@ -144,5 +144,80 @@ def test_a_reweighted_problem_reuses_the_tangents_and_contracts_them_with_its_ow
     np.testing.assert_allclose(gradient, fresh_gradient, rtol=1e-13, atol=1e-15 * np.abs(fresh_gradient).max())
     unweighted_normal, _, _ = base.normal_equations(theta)
     assert not np.allclose(normal, unweighted_normal, rtol=1e-6)  # the weights did change the contraction
-    reweighted.normal_equations(theta + 1e-3)
+    reweighted.normal_equations(theta + 0.1)  # far beyond CHORD_SIGMA standard errors
     assert len(calls) > 0
+
+
+def test_normal_equations_near_the_kept_tangents_reuse_them_with_their_own_residuals(problems):
+    """Within CHORD_SIGMA standard errors of where the kept tangents were rendered, the normal
+    equations render only the radiance (the chord method): the residuals are theta's own, J^T J the
+    kept one, close to theta's own; farther away, or with CHORD_SIGMA 0, the tangents are rendered."""
+    _, by_pose, _, theta = problems
+    base = dataclasses.replace(by_pose, memo={})
+    normal, _, _ = base.normal_equations(theta)
+    sigma = np.sqrt(np.diag(np.linalg.pinv(normal)))
+    calls = []
+    program = base._tangents
+    base._tangents = lambda *args: calls.append(1) or program(*args)
+    signs = np.where(np.arange(theta.size) % 2, 1.0, -1.0)
+    near = theta + 0.5 * evaluate.CHORD_SIGMA * sigma * signs
+    near_normal, near_gradient, near_residuals = base.normal_equations(near)
+    assert calls == []
+    exact_normal, exact_gradient, exact_residuals = dataclasses.replace(by_pose, memo={}).normal_equations(near)
+    np.testing.assert_allclose(near_residuals, exact_residuals, rtol=0, atol=1e-12 * np.abs(exact_residuals).max())
+    np.testing.assert_array_equal(near_normal, normal)  # the kept tangents' J^T J ...
+    assert not np.array_equal(near_normal, exact_normal)
+    np.testing.assert_allclose(near_normal, exact_normal, rtol=1e-2, atol=1e-3 * np.abs(exact_normal).max())
+    np.testing.assert_allclose(near_gradient, exact_gradient, rtol=1e-2, atol=1e-3 * np.abs(exact_gradient).max())
+    base.normal_equations(theta + 2.0 * evaluate.CHORD_SIGMA * sigma * signs)
+    assert len(calls) > 0
+    calls.clear()
+    exact = dataclasses.replace(by_pose, memo={})
+    exact.normal_equations(theta)
+    program_exact = exact._tangents
+    exact._tangents = lambda *args: calls.append(1) or program_exact(*args)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(evaluate, "CHORD_SIGMA", 0.0)
+        exact.normal_equations(near)
+    assert len(calls) > 0
+
+
+def test_the_problems_footprint_geometry_gives_the_fits_validity_mask(tmp_path):
+    """The fit takes which footprints are exact from the footprint geometry its problem keeps
+    (fit.fitter.problem_footprint_valid, computed once for both) instead of a pass of its own
+    (fit.fitter.footprint_valid): the same mask, with invalid footprints in view (the plate's
+    silhouette crosses the patch's border), with a PSF (the padded grid, then the kernel's margin) and
+    with fiducials (no occluders, a homography per pose)."""
+    import json
+    import shutil
+
+    from fit.fitter import footprint_valid, problem_footprint_valid
+    from tests.fit import realistic
+    from tests.fit.synthetic import write
+
+    scene = realistic.scene()
+    scene["occluders"][0]["center"] = [0.1, -0.4, 0.25]  # its silhouette's edge runs across the patch border
+    plans = {"camera": realistic.plan(resolution=(32, 24)), "psf": realistic.plan(psf_sigma_px=1.2, resolution=(32, 24))}
+    directories = {kind: write(tmp_path / kind, seed=3, scene=scene, plan=plan) for kind, plan in plans.items()}
+    mapped = tmp_path / "fiducials"
+    shutil.copytree(directories["camera"], mapped)
+    document = json.loads((mapped / "capture.json").read_text())
+    nx, ny = 32, 24
+    corners = [[-0.5, -0.4], [0.5, -0.4], [0.5, 0.8], [-0.5, 0.8]]  # receiver (s, t) [m] -> a made-up projective map
+    pixels = [[2.0, 1.0], [nx - 3.0, 2.0], [nx - 1.0, ny - 2.0], [0.5, ny - 1.0]]
+    document["camera"].update(pixel_mapping="fiducials", position_m=None, look_at_m=None)
+    document["poses"][0]["fiducials"] = [{"receiver_st_m": a, "pixel_xy": b} for a, b in zip(corners, pixels)]
+    (mapped / "capture.json").write_text(json.dumps(document))
+    directories["fiducials"] = mapped
+    invalid = {}
+    for kind, directory in directories.items():
+        capture = load_capture(directory)
+        scenes = scenes_from_capture(capture)
+        measurement = measurement_of(capture)
+        reference = footprint_valid(capture, scenes, measurement)
+        every = np.ones(reference.shape, bool)
+        problem, _ = least_squares(model.layout_for(("radiance", "size", "albedo"), scenes[0]), capture, scenes,
+                                   observations(capture, scenes, measurement, every), measurement)
+        np.testing.assert_array_equal(problem_footprint_valid(capture, problem, measurement), reference, err_msg=kind)
+        invalid[kind] = int(np.count_nonzero(~reference))
+    assert invalid["camera"] > 0 and invalid["psf"] > invalid["camera"]  # both branches, and the PSF's margin
