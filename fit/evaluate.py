@@ -28,6 +28,11 @@ and the coverage of patches and silhouettes are computed once per pose
 (:meth:`PoseByPose.pose_geometry`, :func:`render.measurement.footprint_geometry`),
 and every evaluation renders the irradiance and its tangents at those points
 only.
+
+Near an optimum the last Gauss-Newton steps are chord steps: normal equations
+at a theta within ``CHORD_SIGMA`` standard errors of the theta whose tangents
+are kept render only the radiance (the residuals stay exact) and reuse those
+tangents (:meth:`PoseByPose.normal_equations`).
 """
 
 from __future__ import annotations
