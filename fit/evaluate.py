@@ -420,19 +420,27 @@ class PoseByPose:
         alone (its weights say which values it holds), for the chord step of :meth:`normal_equations`
         at the same theta)."""
         key = np.asarray(theta, np.float64).tobytes()
-        known = dict(self.memo.get("radiances", {}).get(key, {}))
-        if not everything and self._weighted[0] == key:
-            known = {**self._weighted[1], **known}
         out = {}
         for k, p in enumerate(self._poses):
-            out[p] = known[p] if p in known else self._seen(theta, p, everything, tangents=False)[0]
+            out[p] = self._pose_radiance(theta, key, p, everything)
             self._report(k)
-        if everything:
-            for p, value in out.items():
-                self._remember(key, p, value)
-        else:
-            self._weighted = (key, out)
         return out
+
+    def _pose_radiance(self, theta, key: bytes, p: int, everything: bool) -> np.ndarray:
+        """Pose p's radiance at theta (``key``, its bytes) as :meth:`radiance` gives it: kept, or
+        rendered and kept (every value's in ``memo``, the weighted values' on this problem alone)."""
+        kept = self.memo.get("radiances", {}).get(key, {})
+        weighted = self._weighted[1] if self._weighted[0] == key else {}
+        if p in kept:
+            return kept[p]
+        if not everything and p in weighted:
+            return weighted[p]
+        value = self._seen(theta, p, everything, tangents=False)[0]
+        if everything:
+            self._remember(key, p, value)
+        else:
+            self._weighted = (key, {**weighted, p: value})
+        return value
 
     def _remember(self, key: bytes, p: int, value) -> None:
         """Keep pose p's radiance of every value at the theta of ``key`` (the last MEMO_SIZE thetas)."""
@@ -530,13 +538,7 @@ class PoseByPose:
         key = np.asarray(theta, np.float64).tobytes()
         if reuse_tangents:  # the weighted values' radiance suffices (the residuals of the others are 0)
             derivative = self.memo["tangents"][p][1]
-            known = self.memo.get("radiances", {}).get(key, {})
-            if p in known:
-                value = known[p]
-            else:
-                weighted = self._weighted[1] if self._weighted[0] == key else {}
-                value = weighted[p] if p in weighted else self._seen(theta, p, everything=False, tangents=False)[0]
-                self._weighted = (key, {**weighted, p: value})
+            value = self._pose_radiance(theta, key, p, everything=False)
         else:
             value, derivative = self._tangents_at(theta, p)
             self._remember(key, p, value)

@@ -168,9 +168,10 @@ def problem_footprint_valid(capture: Capture, problem: evaluate.PoseByPose, meas
     poses without a frame count as valid (no value uses them)."""
     ny, nx = capture.x_px.shape
     m = model.psf_radius_px(measurement.psf_sigma_px) if measurement.psf_sigma_px > 0.0 else 0
+    fitted = set(int(q) for q in capture.pose)
     out = []
     for p in range(len(problem.scenes)):
-        if p not in set(int(q) for q in capture.pose):
+        if p not in fitted:
             out.append(np.ones((ny, nx), bool))
             continue
         valid = problem.pose_valid(p).reshape(ny + 2 * m, nx + 2 * m)[m:m + ny, m:m + nx]

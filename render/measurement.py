@@ -551,8 +551,9 @@ def footprint_radiance_from(geometry: FootprintGeometry, scene: Scene) -> Array:
     """The footprint-mean radiance [W/(m^2 sr)] of :func:`footprint_radiance` from its geometry
     (:func:`footprint_geometry`) and the scene's light, occluders and albedos: the irradiance at
     the nodes, weighted by the coefficients and the albedos (receiver, then each patch), of the
-    footprints' shape (``geometry.points.shape[:-3]``; ``geometry.valid`` is not used). Only the irradiance is rendered: a fit whose free parameters are
-    the light's and the albedos renders this per evaluation, the geometry once."""
+    footprints' shape (``geometry.points.shape[:-3]``; ``geometry.valid`` is not used). Only the
+    irradiance is rendered: a fit whose free parameters are the light's and the albedos renders
+    this per evaluation, the geometry once."""
     receiver = scene.receiver
     e = irradiance(scene, geometry.points)  # (..., n, n)
     albedos = jnp.concatenate([jnp.reshape(receiver.albedo, (1,)), receiver.patch_albedos]).astype(e.dtype)
