@@ -1,6 +1,7 @@
 """Benchmark: analytic irradiance throughput and compile time; exact disk shadows.
 
-For a rectangle and a disk light over 256^2 and 1024^2 receiver grids, in
+For a rectangle and a disk light 1 m up and the rectangle 5 m up (the polygon
+kernel's far field) over 256^2 and 1024^2 receiver grids, in
 float32 and float64: the compile time of the jitted irradiance and the warm
 throughput (points per second, median of repeated runs). Then the disk light
 with one blocker (render.examples.disk_light_blocker) on a 512^2 grid over
@@ -37,10 +38,13 @@ from render.scene import DiskLight, RectLight, Scene, default_receiver, receiver
 
 
 def make_scene(kind: str, dtype) -> Scene:
+    """"rect", "disk": 1 m above the 3 m x 3 m grid; "rect-far": the rectangle 5 m up, where every
+    point is in the polygon kernel's far field (the light's radius below 0.1 of its distance)."""
     receiver = default_receiver(dtype)
-    if kind == "rect":
+    if kind in ("rect", "rect-far"):
         light = RectLight(
-            center=jnp.array([0.1, -0.05, 1.0], dtype), normal=jnp.array([0.0, 0.0, -1.0], dtype),
+            center=jnp.array([0.1, -0.05, 5.0 if kind == "rect-far" else 1.0], dtype),
+            normal=jnp.array([0.0, 0.0, -1.0], dtype),
             u_axis=jnp.array([1.0, 0.0, 0.0], dtype), size=jnp.array([0.5, 0.3], dtype),
             radiance=jnp.asarray(100.0, dtype),
         )
@@ -140,13 +144,13 @@ def main() -> None:
 
     rows = [
         measure(kind, n, dtype, args.repeats)
-        for kind in ("rect", "disk")
+        for kind in ("rect", "rect-far", "disk")
         for dtype in (jnp.float32, jnp.float64)
         for n in args.grids
     ]
-    print(f"{'light':6} {'dtype':8} {'grid':>6} {'compile [s]':>12} {'median [ms]':>12} {'Mpoints/s':>10}")
+    print(f"{'light':8} {'dtype':8} {'grid':>6} {'compile [s]':>12} {'median [ms]':>12} {'Mpoints/s':>10}")
     for r in rows:
-        print(f"{r['light']:6} {r['dtype']:8} {r['grid']:>6} {r['compile_s']:12.3f} "
+        print(f"{r['light']:8} {r['dtype']:8} {r['grid']:>6} {r['compile_s']:12.3f} "
               f"{1e3 * r['median_s']:12.2f} {r['points_per_s'] / 1e6:10.2f}")
     disk_rows, accuracy = disk_shadow_rows(args.repeats, args.reference_points)
     print(f"\n{'case':26} {'dtype':8} {'compile [s]':>12} {'median [ms]':>12} {'Mpoints/s':>10}   (512^2 grid)")

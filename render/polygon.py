@@ -15,9 +15,13 @@ u = tan^2(theta) for small angles, by atan2 otherwise.
 Where the light is small against its distance the edge terms, each of order
 (size / distance), cancel to a result of order (size / distance)^2, and the
 contour formula loses relative accuracy. There the integrand is smooth over
-the light and a fixed cubature of the clipped polygon is accurate to far
-below the rounding error of the contour sum; this far-field branch is used
-when the light's radius is below ``FAR_FIELD_RATIO`` times its distance.
+the light and a fixed cubature of the polygon is accurate to far below the
+rounding error of the contour sum; this far-field branch is used when the
+light's radius is below ``FAR_FIELD_RATIO`` times its distance. Where the
+whole light is above a point's horizon (nearly every far point) the nodes
+are the same for every point, one fused loop over the points per node; the
+few points whose horizon cuts the light are gathered and their clipped
+polygon is fanned.
 
 The edge sum runs first in one fused loop over the points
 (:mod:`render.lean`) where the whole light is above the horizon; the
@@ -373,7 +377,8 @@ def _cubature(offsets, apex, normal, light_normal):
     boundary, each integrated with a degree-9 conical product rule. The
     vertices stay offsets from the light's centre (3, K, 1) and ``apex`` is
     the centre relative to each point (3, N), so a small light keeps its
-    shape. All triangles and quadrature points are one array expression.
+    shape. All triangles and quadrature points are one array expression
+    (this runs on chunks of the few points whose horizon cuts the light).
     """
     starts = jnp.broadcast_to(offsets, offsets.shape[:2] + apex.shape[1:])
     ends = jnp.roll(starts, -1, axis=1)
@@ -388,6 +393,51 @@ def _cubature(offsets, apex, normal, light_normal):
     r2 = dot(pts, pts)
     f = dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2)
     return jnp.sum(area * jnp.sum(weights[:, None, None] * f, axis=0), axis=0)
+
+
+def _whole_cubature(offsets, apex, inverse, normal, light_normal):
+    """:func:`_cubature` of the whole (unclipped) polygon, for points that see all of it above
+    their horizon: the same fan and rule, whose nodes are then the same for every point.
+
+    Args:
+        offsets: vertices relative to the light's centre [m], (K, 3).
+        apex: the centre relative to each point, in units of the point's distance, (3, N).
+        inverse: 1 / that unit [1/m], (N,).
+    """
+    bary = jnp.asarray(_FAR_BARY, apex.dtype)  # (Q, 3)
+    weights = jnp.asarray(_FAR_WEIGHTS, apex.dtype)  # (Q,)
+    ends = jnp.roll(offsets, -1, axis=0)
+    area = 0.5 * jnp.cross(offsets, ends) @ light_normal  # (K,)
+    nodes = (bary[:, None, 1, None] * offsets[None] + bary[:, None, 2, None] * ends[None]).reshape(-1, 3).T  # (3, QK)
+    node_weights = (weights[:, None] * area[None]).reshape(-1)  # (QK,)
+
+    def node(m, total):  # one node for every point: a fused loop over the points, nothing (QK, N) is held
+        pts = apex + nodes[:, m, None] * inverse
+        r2 = dot(pts, pts)
+        return total + node_weights[m] * (dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2))
+
+    total = jax.lax.fori_loop(0, nodes.shape[1], node, jnp.zeros(apex.shape[1:], apex.dtype))
+    return total * (inverse * inverse)  # the areas in units of the point's distance
+
+
+def _far_field(offsets, apex_far, unit_far, use_far, normal, light_normal):
+    """The far-field cubature of every point where ``use_far`` (0 elsewhere), (N,).
+
+    Where the whole light is above a point's horizon (nearly every far point) the fan of the
+    unclipped polygon is integrated (:func:`_whole_cubature`); the points whose horizon cuts the
+    light are gathered and clipped (:func:`_cubature`).
+    """
+    inverse = 1.0 / unit_far
+    apex = apex_far * inverse
+    height = dot(normal, apex_far)
+    whole = functools.reduce(jnp.logical_and, [height + jnp.dot(offsets[j], normal) >= 0
+                                               for j in range(offsets.shape[0])])
+
+    def clipped(rows):
+        return _cubature(offsets.T[:, :, None] * inverse[rows], apex[:, rows], normal, light_normal)
+
+    cut = compacted_map(use_far & ~whole, clipped, CAREFUL_CHUNK, apex.dtype)
+    return jnp.where(whole, _whole_cubature(offsets, apex, inverse, normal, light_normal), cut)
 
 
 def polygon_normal(vertices):
@@ -478,7 +528,7 @@ def polygon_irradiance(center, offsets, radiance, points, normal):
     exact = jnp.where(need, slow, -0.5 * jnp.where(uncertified, 0.0, fast))
     cubed = jax.lax.cond(
         jnp.any(use_far),
-        lambda: _cubature(offsets.T[:, :, None] / unit_far, apex_far / unit_far, normal, light_normal),
+        lambda: _far_field(offsets, apex_far, unit_far, use_far, normal, light_normal),
         lambda: jnp.zeros(points.shape[:1], points.dtype),
     )
     factor = jnp.where(far, cubed, exact)
