@@ -73,6 +73,10 @@ ARC_KERNEL = True
 # The fused kernel is compiled only for calls with at least this many
 # points (it adds seconds of compilation, which small calls do not repay).
 LEAN_MIN_POINTS = 8192
+# ... and only for lights of at most this many vertices: its loops are unrolled over the light's
+# cone planes: compiling it for a 24-gon at 9216 points passed 10 GB, for a disk's 32-gon at
+# 262144 points (bench/irradiance_throughput.py) the process was killed for memory.
+LEAN_MAX_LIGHT_VERTICES = 8
 # A chord from the light-plane cut that subtends less than this angle [rad]
 # is not used as a clipping plane (its plane would be rounding noise); the
 # region it would cut off is smaller than its angle.
@@ -600,7 +604,8 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
             (:func:`_lean_blocked_kernel`), tried first for a polygon light;
             0 sends every point through the careful kernel (for tests and
             benchmarks: the results agree to rounding), as do calls with
-            fewer than ``LEAN_MIN_POINTS`` points.
+            fewer than ``LEAN_MIN_POINTS`` points and lights of more than
+            ``LEAN_MAX_LIGHT_VERTICES`` vertices.
     """
     if not occluders:
         return free
@@ -629,7 +634,9 @@ def subtract_shadows(free, center, offsets, cover_offsets, radiance, points, nor
     def kernel(rows):
         return _blocked_kernel(center, offsets, pieces, points[rows].T, normal, reach[:, rows], disk_radius)
 
-    if disk_radius is None and lean_chunk and points.shape[0] >= LEAN_MIN_POINTS:
+    use_lean = (disk_radius is None and lean_chunk and points.shape[0] >= LEAN_MIN_POINTS
+                and offsets.shape[0] <= LEAN_MAX_LIGHT_VERTICES)
+    if use_lean:
         arrays = (pieces.vertices, pieces.normals, pieces.one_sided, pieces.edges)
         blocked = _fused_first(tuple(int(k) for k in pieces.owner), chunk, lean_chunk,
                                center, offsets, arrays, points, normal, reach, need)

@@ -396,3 +396,26 @@ def test_float32_finite_and_close_to_float64():
     assert e32.dtype == np.float32
     free = np.asarray(exact(unoccluded(scene64), points))
     assert np.all(np.abs(e32 - e64) <= 1e-4 * free)
+
+
+def test_many_sided_polygon_light_shadow_on_a_large_call():
+    """A 24-sided polygon light over a blocker, in one call of more than LEAN_MIN_POINTS points:
+    the fused kernel is not compiled for such a light (compiling its unrolled program for this
+    call passed 10 GB and was stopped), and the values equal those of small calls (careful
+    kernel) to rounding, with the umbra exactly 0."""
+    from render import shadow
+    from render.scene import PolygonLight
+
+    sides = 24
+    assert sides > shadow.LEAN_MAX_LIGHT_VERTICES
+    angle = -2 * np.pi * np.arange(sides) / sides  # counter-clockwise about the downward normal
+    vertices = np.stack([0.25 * np.cos(angle), 0.25 * np.sin(angle), np.full(sides, 1.0)], axis=1)
+    base = examples.square_blocker()
+    scene = dataclasses.replace(base, light=PolygonLight(vertices=f64(vertices), radiance=f64(50.0)))
+    points = grid(96, 0.8)  # 9216 points
+    assert points.shape[0] >= shadow.LEAN_MIN_POINTS
+    large = np.asarray(_exact(scene, points))
+    small = np.concatenate([np.asarray(exact(scene, points[k:k + 1024])) for k in range(0, points.shape[0], 1024)])
+    np.testing.assert_allclose(large, small, rtol=0.0, atol=1e-13 * np.max(small))
+    free = np.asarray(_exact(unoccluded(scene), points))
+    assert np.any(large == 0.0) and np.any((large > 0) & (large < 0.99 * free)) and np.all(large <= free)
