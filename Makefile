@@ -43,10 +43,11 @@ test: $(STAMP) chromium
 test-fast: $(STAMP) chromium
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow and not validation"
 
-## validate: the statistical validation (fits over 60 noise seeds per realistic capture, about
-## 2 minutes on 2 cores; tests/fit/test_realistic_ensembles.py); CI runs it after the suite
+## validate: the statistical validation (fits over 60 noise seeds per realistic capture,
+## tests/fit/test_realistic_ensembles.py) and the renderer's 10 000-scene finiteness sweep per
+## dtype (tests/render/test_float32_sweep.py); about 5 minutes on 2 cores; CI runs it after the suite
 validate: $(STAMP)
-	$(PY) -m pytest -q -rP -n 2 --dist loadgroup -m validation tests/fit/test_realistic_ensembles.py
+	$(PY) -m pytest -q -rP -n 2 --dist loadgroup -m validation tests/fit/test_realistic_ensembles.py tests/render/test_float32_sweep.py
 
 ## bench: benchmarks (tables + JSON/PNG in bench/results/): analytic throughput, speed against
 ## error, fit speed (installs the bench extra, optimistix, for the comparison)
