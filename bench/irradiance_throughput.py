@@ -39,7 +39,9 @@ from render.scene import DiskLight, RectLight, Scene, default_receiver, receiver
 
 def make_scene(kind: str, dtype) -> Scene:
     """"rect", "disk": 1 m above the 3 m x 3 m grid; "rect-far": the rectangle 5 m up, where every
-    point is in the polygon kernel's far field (the light's radius below 0.1 of its distance)."""
+    point is in the polygon kernel's far field (the light's radius below 0.1 of its distance).
+    "rect-far" runs the program compiled for "rect" (one program holds both branches), so its
+    compile time reads as about 0."""
     receiver = default_receiver(dtype)
     if kind in ("rect", "rect-far"):
         light = RectLight(

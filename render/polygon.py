@@ -390,9 +390,14 @@ def _cubature(offsets, apex, normal, light_normal):
     # Quadrature points relative to x, (3, Q, S, N).
     pts = (apex[:, None, None, :] + bary[None, :, 1, None, None] * starts[:, None]
            + bary[None, :, 2, None, None] * ends[:, None])
-    r2 = dot(pts, pts)
-    f = dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2)
+    f = _integrand(pts, normal, light_normal)
     return jnp.sum(area * jnp.sum(weights[:, None, None] * f, axis=0), axis=0)
+
+
+def _integrand(pts, normal, light_normal):
+    """cos(theta_x) cos(theta_y) / r^2 at light points ``pts`` relative to x, fields (3, ...)."""
+    r2 = dot(pts, pts)
+    return dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2)
 
 
 def _whole_cubature(offsets, apex, inverse, normal, light_normal):
@@ -412,9 +417,7 @@ def _whole_cubature(offsets, apex, inverse, normal, light_normal):
     node_weights = (weights[:, None] * area[None]).reshape(-1)  # (QK,)
 
     def node(m, total):  # one node for every point: a fused loop over the points, nothing (QK, N) is held
-        pts = apex + nodes[:, m, None] * inverse
-        r2 = dot(pts, pts)
-        return total + node_weights[m] * (dot(pts, normal) * (-dot(pts, light_normal)) / (r2 * r2))
+        return total + node_weights[m] * _integrand(apex + nodes[:, m, None] * inverse, normal, light_normal)
 
     total = jax.lax.fori_loop(0, nodes.shape[1], node, jnp.zeros(apex.shape[1:], apex.dtype))
     return total * (inverse * inverse)  # the areas in units of the point's distance
@@ -429,9 +432,7 @@ def _far_field(offsets, apex_far, unit_far, use_far, normal, light_normal):
     """
     inverse = 1.0 / unit_far
     apex = apex_far * inverse
-    height = dot(normal, apex_far)
-    whole = functools.reduce(jnp.logical_and, [height + jnp.dot(offsets[j], normal) >= 0
-                                               for j in range(offsets.shape[0])])
+    whole = jnp.all(dot(normal, apex_far)[None] + (offsets @ normal)[:, None] >= 0, axis=0)  # every vertex
 
     def clipped(rows):
         return _cubature(offsets.T[:, :, None] * inverse[rows], apex[:, rows], normal, light_normal)
