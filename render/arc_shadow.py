@@ -193,25 +193,13 @@ def _signed_certified_sum(arcs, normal, certified):
     """sum of sign * (Lambert's edge term) over the arcs where certified, else NaN.
 
     The rules of :func:`render.lean.certified_sum`: every present arc's term
-    certified, and not a sum that cancels where the split sum (whole turns
-    of the arcs' angles in the tangent plane plus remainders) would be
-    better conditioned.
+    certified, and a sum that does not cancel beyond ``lean.CANCELLATION_LIMIT``.
     """
-    total = scale = split_scale = w_sum = 0.0
+    total = scale = 0.0
     for a, b, present, sign in arcs:  # rows of edges: their terms are summed over the rows
         term, ok = lean.edge_term(a, b, normal, poly.SERIES_LIMIT)
         term = jnp.where(present, sign * term, 0.0)
         total = total + jnp.sum(term, axis=0)
         scale = scale + jnp.sum(jnp.abs(term), axis=0)
         certified = certified & jnp.all(ok | ~present, axis=0)
-        y = dot(lean.cross(a, b), normal)
-        x = dot(a, b) - dot(a, normal) * dot(b, normal)
-        defined = present & ((y != 0) | (x != 0))
-        w = jnp.where(defined, sign * jnp.arctan2(jnp.where(defined, y, 0.0), jnp.where(defined, x, 1.0)), 0.0)
-        w_sum = w_sum + jnp.sum(w, axis=0)
-        split_scale = split_scale + jnp.sum(jnp.abs(term - w), axis=0)
-    turns = jnp.round(w_sum / (2 * jnp.pi))
-    whole = jnp.abs(w_sum - 2 * jnp.pi * turns) < poly.WINDING_TOLERANCE
-    split_better = whole & (2 * jnp.pi * jnp.abs(turns) + split_scale < scale)
-    cancels = scale > lean.SPLIT_CANCELLATION * jnp.abs(total)
-    return jnp.where(certified & ~(split_better & cancels), total, jnp.nan)
+    return jnp.where(certified & ~lean.cancels(total, scale), total, jnp.nan)

@@ -26,9 +26,9 @@ import jax.numpy as jnp
 
 from render._soa import dot  # a . b: works on component tuples as on (3, N) fields
 
-# A plain sum that cancels by more than this factor is refused where the
-# split sum is better conditioned (its derivative would lose accuracy).
-SPLIT_CANCELLATION = 2.0
+# A plain sum that cancels by more than this factor is refused: there the careful form
+# (render.polygon.contour_sum) weighs it against the split sum. One limit for both forms.
+CANCELLATION_LIMIT = 50.0
 # Coefficients of atan(sqrt u) / sqrt u = sum_k (-u)^k / (2k + 1), as in render.polygon.
 SERIES_COEFFS = (1.0, -1.0 / 3, 1.0 / 5, -1.0 / 7, 1.0 / 9, -1.0 / 11)
 
@@ -105,21 +105,19 @@ def polygon(vertices, present=True):
     return [(vertices[k], vertices[(k + 1) % len(vertices)], present) for k in range(len(vertices))]
 
 
-def certified_sum(segments, normal, series_limit, winding_tolerance):
+def certified_sum(segments, normal, series_limit):
     """The plain edge sum over a contour where it is certified, else NaN.
 
-    Certified where every present edge is (:func:`edge_term`) and the
-    careful form would not prefer its split sum 2 pi w + sum R_k
-    (:func:`render.polygon.contour_sum`) to a plain sum that cancels, i.e.
-    unless sum |T_k| > SPLIT_CANCELLATION |sum T_k|, the W_k (the edges'
-    angles projected into the tangent plane) sum to whole turns and
-    2 pi |w| + sum |R_k| < sum |T_k|. Here R_k is estimated as T_k - W_k:
-    the estimate decides only which form is better conditioned, and where it
-    errs the two are conditioned alike. Where the split is better the plain
-    sum's value can still be accurate but its derivative is not (measured
-    4e-4 off on the slivers at a penumbra's rim), so those points are refused.
+    Certified where every present edge is (:func:`edge_term`) and the terms
+    do not cancel by more than ``CANCELLATION_LIMIT`` (sum |T_k| <=
+    CANCELLATION_LIMIT |sum T_k|): the rule by which the careful form
+    (:func:`render.polygon.contour_sum`) keeps the plain sum and does not try
+    its split sum 2 pi w + sum R_k. The plain sum's rounding error is then
+    below CANCELLATION_LIMIT eps of the result, its value and derivative the
+    careful form's to rounding; a sum that cancels more is refused, and the
+    careful form chooses.
     """
-    total = scale = split_scale = w_sum = 0.0
+    total = scale = 0.0
     certified = True
     for a, b, present in segments:
         term, ok = edge_term(a, b, normal, series_limit)
@@ -127,15 +125,9 @@ def certified_sum(segments, normal, series_limit, winding_tolerance):
         total = total + term
         scale = scale + jnp.abs(term)
         certified = certified & (ok | ~present)
-        # W = atan2(n . (a x b), a_p . b_p), a_p . b_p = a . b - (n . a)(n . b); 0 where both vanish.
-        y = dot(cross(a, b), normal)
-        x = dot(a, b) - dot(a, normal) * dot(b, normal)
-        defined = present & ((y != 0) | (x != 0))
-        w = jnp.where(defined, jnp.arctan2(jnp.where(defined, y, 0.0), jnp.where(defined, x, 1.0)), 0.0)
-        w_sum = w_sum + w
-        split_scale = split_scale + jnp.abs(term - w)
-    turns = jnp.round(w_sum / (2 * jnp.pi))
-    whole = jnp.abs(w_sum - 2 * jnp.pi * turns) < winding_tolerance
-    split_better = whole & (2 * jnp.pi * jnp.abs(turns) + split_scale < scale)
-    cancels = scale > SPLIT_CANCELLATION * jnp.abs(total)
-    return jnp.where(certified & ~(split_better & cancels), total, jnp.nan)
+    return jnp.where(certified & ~cancels(total, scale), total, jnp.nan)
+
+
+def cancels(total, scale):
+    """Where a sum of terms whose magnitudes add to ``scale`` cancels beyond ``CANCELLATION_LIMIT``."""
+    return scale > CANCELLATION_LIMIT * jnp.abs(total)

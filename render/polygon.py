@@ -202,8 +202,9 @@ def _atan_ratio_divided_difference(u, v):
 
 
 # The split form is evaluated where the plain edge sum cancels by more than
-# this factor (its relative rounding error would exceed ~1e-14 in float64).
-CANCELLATION_LIMIT = 50.0
+# this factor (its relative rounding error would exceed ~1e-14 in float64);
+# the fused sums of render.lean refuse the same points.
+CANCELLATION_LIMIT = lean.CANCELLATION_LIMIT
 # |sum W - 2 pi w| below this [rad] means the receiver point's foot is not
 # on the projected boundary, so the W sum is exactly 2 pi w.
 WINDING_TOLERANCE = 1e-3
@@ -515,12 +516,20 @@ def polygon_irradiance(center, offsets, radiance, points, normal):
     unit_far = _norm(apex_far)
     # The edge sum in one fused loop where it certifies itself (render.lean);
     # the careful form, on the compacted remainder, elsewhere.
-    vertices = [lean.components(v / unit) for v in relative_vertices(center, offsets, points_t, in_front, stand_in)]
     # (Only where the whole light is above the horizon: no clipping, a smaller loop.)
-    above = functools.reduce(jnp.logical_and, [lean.dot(v, normal) > 0 for v in vertices])
-    fast = lean.certified_sum(lean.polygon(vertices), normal, SERIES_LIMIT, WINDING_TOLERANCE)
-    uncertified = jnp.isnan(fast) | ~above
-    need = uncertified & in_front & ~far
+    near = in_front & ~far
+
+    def fused():
+        vertices = [lean.components(v / unit) for v in relative_vertices(center, offsets, points_t, in_front, stand_in)]
+        above = functools.reduce(jnp.logical_and, [lean.dot(v, normal) > 0 for v in vertices])
+        fast = lean.certified_sum(lean.polygon(vertices), normal, SERIES_LIMIT)
+        return jnp.where(above, fast, jnp.nan)
+
+    # The conditional also keeps the fused loop whole: its result has several consumers, and
+    # without a boundary XLA splits the loop at every edge's arctan2 (measured 2x slower).
+    fast = jax.lax.cond(jnp.any(near), fused, lambda: jnp.full(points.shape[:1], jnp.nan, points.dtype))
+    uncertified = jnp.isnan(fast)
+    need = uncertified & near
 
     def careful(rows):
         return _careful_edge_sum(center, offsets, points_t[:, rows], normal, light_radius)

@@ -211,9 +211,8 @@ def test_fused_unoccluded_polygon_equals_careful_form_and_mpmath():
 def test_certification_refuses_what_it_cannot_vouch_for():
     """NaN from the fused shadow kernel where the careful kernel must run: an
     occluder crossing the light's plane, points where two occluders' cones
-    meet, and blocked slivers whose edge sum cancels (there the plain sum's
-    derivative is off: the careful kernel's split sum agrees with central
-    differences, test above)."""
+    meet, and blocked slivers whose edge sum cancels beyond the careful
+    form's limit (there the careful form weighs its split sum)."""
     points = grid_points(64)
 
     @jax.jit
@@ -232,5 +231,7 @@ def test_certification_refuses_what_it_cannot_vouch_for():
     careful = np.asarray(_careful(examples.rotated_blocker(), points))
     free = np.asarray(jax.jit(render.irradiance)(dataclasses.replace(examples.rotated_blocker(), occluders=()),
                                                  points))
-    rim = np.isnan(one) & (careful > 0.999 * free)
-    assert rim.sum() > 0.3 * np.isnan(one).sum()  # mostly the slivers at the rim
+    blocked = free - careful
+    rim = (blocked > 0) & (blocked < 1e-3 * free)  # slivers at the penumbra's rim: their edge sums cancel
+    assert rim.sum() > 20 and np.all(np.isnan(one[rim]))
+    assert not np.any(np.isnan(one[blocked > 0.1 * free]))  # a broad blocked part does not cancel
