@@ -192,14 +192,20 @@ def blocked_arc_kernel(light_center, offsets, pieces, points_t, normal, reach):
 def _signed_certified_sum(arcs, normal, certified):
     """sum of sign * (Lambert's edge term) over the arcs where certified, else NaN.
 
-    The rules of :func:`render.lean.certified_sum`: every present arc's term
-    certified, and a sum that does not cancel beyond ``lean.CANCELLATION_LIMIT``.
+    The rules of :func:`render.lean.certified_sum` with its winding test:
+    every present arc's term certified, and not a sum that cancels beyond
+    ``lean.CANCELLATION_LIMIT`` where the split sum (whole turns of the arcs'
+    angles in the tangent plane plus remainders) would be better conditioned.
     """
-    total = scale = 0.0
+    total = scale = split_scale = w_sum = 0.0
     for a, b, present, sign in arcs:  # rows of edges: their terms are summed over the rows
         term, ok = lean.edge_term(a, b, normal, poly.SERIES_LIMIT)
         term = jnp.where(present, sign * term, 0.0)
         total = total + jnp.sum(term, axis=0)
         scale = scale + jnp.sum(jnp.abs(term), axis=0)
         certified = certified & jnp.all(ok | ~present, axis=0)
-    return jnp.where(certified & ~lean.cancels(total, scale), total, jnp.nan)
+        w = sign * lean.projected_angle(a, b, normal, present)
+        w_sum = w_sum + jnp.sum(w, axis=0)
+        split_scale = split_scale + jnp.sum(jnp.abs(term - w), axis=0)
+    refused = lean.cancels(total, scale) & lean.split_better(w_sum, split_scale, scale, poly.WINDING_TOLERANCE)
+    return jnp.where(certified & ~refused, total, jnp.nan)

@@ -12,12 +12,18 @@ axes, no conditionals, one output).
 
 Each edge term (the careful form's general branch and its small-angle
 series) also says whether it is exactly the careful one (its end points are
-not so short that products underflow), and a sum is certified only where the
-careful form would not prefer its split sum. A sum that is not certified is returned as NaN; the caller
+not so short that products underflow), and a sum is certified only where its
+terms do not cancel beyond the limit up to which the careful form keeps the
+plain sum. A sum that is not certified is returned as NaN; the caller
 sends those points (few: edges seen end-on, grazing and degenerate
-configurations) through the careful form, so every value is the careful
+configurations, slivers) through the careful form, so every value is the careful
 form's to rounding. NaN carries no derivative through ``jnp.where``, so
 gradients stay finite.
+
+A caller whose fused result has several consumers (the NaN test and the
+value) computes it inside a conditional: without that boundary XLA's CPU
+fusion splits the loop at every edge's arctan2 and writes each edge's
+terms to memory (measured 2x slower on the unoccluded polygon).
 """
 
 from __future__ import annotations
@@ -105,7 +111,7 @@ def polygon(vertices, present=True):
     return [(vertices[k], vertices[(k + 1) % len(vertices)], present) for k in range(len(vertices))]
 
 
-def certified_sum(segments, normal, series_limit):
+def certified_sum(segments, normal, series_limit, winding_tolerance=None):
     """The plain edge sum over a contour where it is certified, else NaN.
 
     Certified where every present edge is (:func:`edge_term`) and the terms
@@ -113,11 +119,18 @@ def certified_sum(segments, normal, series_limit):
     CANCELLATION_LIMIT |sum T_k|): the rule by which the careful form
     (:func:`render.polygon.contour_sum`) keeps the plain sum and does not try
     its split sum 2 pi w + sum R_k. The plain sum's rounding error is then
-    below CANCELLATION_LIMIT eps of the result, its value and derivative the
-    careful form's to rounding; a sum that cancels more is refused, and the
-    careful form chooses.
+    below CANCELLATION_LIMIT eps of the result.
+
+    With ``winding_tolerance`` a sum that cancels more is refused only where
+    the split sum would be better conditioned: the W_k (the edges' angles
+    projected into the tangent plane) sum to whole turns and 2 pi |w| +
+    sum |R_k| < sum |T_k|, R_k estimated as T_k - W_k (the estimate decides
+    only which form is better conditioned; where it errs the two are
+    conditioned alike). That costs a second arctan2 per edge and refuses
+    fewer points: worth it for clipped contours, whose kernels spend their
+    time clipping, not for the unoccluded polygon.
     """
-    total = scale = 0.0
+    total = scale = split_scale = w_sum = 0.0
     certified = True
     for a, b, present in segments:
         term, ok = edge_term(a, b, normal, series_limit)
@@ -125,7 +138,31 @@ def certified_sum(segments, normal, series_limit):
         total = total + term
         scale = scale + jnp.abs(term)
         certified = certified & (ok | ~present)
-    return jnp.where(certified & ~cancels(total, scale), total, jnp.nan)
+        if winding_tolerance is not None:
+            w = projected_angle(a, b, normal, present)
+            w_sum = w_sum + w
+            split_scale = split_scale + jnp.abs(term - w)
+    refused = cancels(total, scale)
+    if winding_tolerance is not None:
+        refused = refused & split_better(w_sum, split_scale, scale, winding_tolerance)
+    return jnp.where(certified & ~refused, total, jnp.nan)
+
+
+def projected_angle(a, b, normal, present):
+    """W = atan2(n . (a x b), a_p . b_p), a_p . b_p = a . b - (n . a)(n . b): the signed angle of
+    the edge a -> b projected into the tangent plane; 0 where absent or where both vanish."""
+    y = dot(cross(a, b), normal)
+    x = dot(a, b) - dot(a, normal) * dot(b, normal)
+    defined = present & ((y != 0) | (x != 0))
+    return jnp.where(defined, jnp.arctan2(jnp.where(defined, y, 0.0), jnp.where(defined, x, 1.0)), 0.0)
+
+
+def split_better(w_sum, split_scale, scale, winding_tolerance):
+    """Where the split sum (whole turns of the W plus the sum of |T - W|) is better conditioned
+    than the plain sum of scale sum |T|."""
+    turns = jnp.round(w_sum / (2 * jnp.pi))
+    whole = jnp.abs(w_sum - 2 * jnp.pi * turns) < winding_tolerance
+    return whole & (2 * jnp.pi * jnp.abs(turns) + split_scale < scale)
 
 
 def cancels(total, scale):

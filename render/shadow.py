@@ -494,7 +494,7 @@ def _lean_blocked_kernel(light_center, offsets, pieces: PieceArrays, points_t, n
         return contour
 
     def value(contour, weight, void):
-        total = lean.certified_sum(contour, normal, poly.SERIES_LIMIT)
+        total = lean.certified_sum(contour, normal, poly.SERIES_LIMIT, poly.WINDING_TOLERANCE)
         return jnp.where(void, jnp.where(weight != 0, -0.5 * weight * total, 0.0), jnp.nan)
 
     def single(i):

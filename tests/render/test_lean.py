@@ -212,7 +212,7 @@ def test_certification_refuses_what_it_cannot_vouch_for():
     """NaN from the fused shadow kernel where the careful kernel must run: an
     occluder crossing the light's plane, points where two occluders' cones
     meet, and blocked slivers whose edge sum cancels beyond the careful
-    form's limit (there the careful form weighs its split sum)."""
+    form's limit where its split sum is better conditioned."""
     points = grid_points(64)
 
     @jax.jit
@@ -232,6 +232,7 @@ def test_certification_refuses_what_it_cannot_vouch_for():
     free = np.asarray(jax.jit(render.irradiance)(dataclasses.replace(examples.rotated_blocker(), occluders=()),
                                                  points))
     blocked = free - careful
-    rim = (blocked > 0) & (blocked < 1e-3 * free)  # slivers at the penumbra's rim: their edge sums cancel
-    assert rim.sum() > 20 and np.all(np.isnan(one[rim]))
-    assert not np.any(np.isnan(one[blocked > 0.1 * free]))  # a broad blocked part does not cancel
+    refused = np.isnan(one)
+    # Only slivers are refused (a broad blocked part does not cancel), mostly those at the rim.
+    assert np.all((blocked[refused] > 0) & (blocked[refused] < 0.1 * free[refused]))
+    assert np.sum(refused & (blocked < 1e-3 * free)) > 0.3 * refused.sum()
