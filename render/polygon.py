@@ -516,11 +516,11 @@ def polygon_irradiance(center, offsets, radiance, points, normal):
     unit_far = _norm(apex_far)
     # The edge sum in one fused loop where it certifies itself (render.lean);
     # the careful form, on the compacted remainder, elsewhere.
-    # (Only where the whole light is above the horizon: no clipping, a smaller loop.)
     near = in_front & ~far
 
     def fused():
         vertices = [lean.components(v / unit) for v in relative_vertices(center, offsets, points_t, in_front, stand_in)]
+        # Only where the whole light is above the horizon: no clipping, a smaller loop.
         above = functools.reduce(jnp.logical_and, [lean.dot(v, normal) > 0 for v in vertices])
         fast = lean.certified_sum(lean.polygon(vertices), normal, SERIES_LIMIT)
         return jnp.where(above, fast, jnp.nan)
